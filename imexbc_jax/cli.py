@@ -68,6 +68,12 @@ _EVAL_EPISODES = flags.DEFINE_integer('eval_episodes', None,
 _DATA_BACKEND = flags.DEFINE_enum('data_backend', 'mujoco', ['mujoco', 'mjx'],
                                   'Simulator that generates a missing '
                                   'dataset.')
+_MATMUL_PRECISION = flags.DEFINE_enum(
+    'matmul_precision', 'default',
+    ['default', 'float32', 'tensorfloat32', 'bfloat16'],
+    'Internal precision of float32 matmuls (jax_default_matmul_precision). '
+    'default: the backend\'s choice (TF32 on recent NVIDIA GPUs); float32: '
+    'exact and slower; bfloat16: fastest, least precise. Ignored on CPU.')
 flags.DEFINE_integer('ensemble_size', None, 'N, critics in the ensemble.')
 flags.DEFINE_integer('topk', None, 'K of topK: mean of the K smallest Qs.')
 flags.DEFINE_float('lambda_', None, 'Weight of maxQ vs BC (eq. 6).')
@@ -221,6 +227,9 @@ def run_training() -> dict:
 
   module, algo_config, run, dataset_name = build_configs()
   _check_workdir(run.workdir)
+  if _MATMUL_PRECISION.value != 'default':
+    import jax  # pylint: disable=g-import-not-at-top
+    jax.config.update('jax_default_matmul_precision', _MATMUL_PRECISION.value)
   try:
     info = registry.resolve(dataset_name, task=_ENV.value,
                             backend=_DATA_BACKEND.value)
@@ -255,7 +264,8 @@ def run_training() -> dict:
                   task=info.task, score_source=info.score_source,
                   dataset_transitions=dataset.size,
                   random_return_provenance=reference.provenance,
-                  expert_return=reference.r_max)
+                  expert_return=reference.r_max,
+                  matmul_precision=_MATMUL_PRECISION.value)
   train.write_json_atomic(
       os.path.join(run.workdir, 'config.json'),
       dict(run=dataclasses.asdict(run),

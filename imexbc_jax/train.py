@@ -77,17 +77,20 @@ def eval_key(seed: int) -> jax.Array:
   return jax.random.split(jax.random.PRNGKey(seed))[1]
 
 
-def make_train_chunk(update: Callable, chunk_steps: int) -> Callable:
+def make_train_chunk(update: Callable, chunk_steps: int,
+                     unroll: int = 1) -> Callable:
   """jit(vmap over seeds of lax.scan of ``chunk_steps`` updates).
 
   Returns ``train_chunk(states, dataset) -> (states, metrics)``: ``states``
   has a leading seed axis and is donated; the dataset is shared by all seeds
   (``in_axes=None``); metrics are the per-seed means over the chunk, (S,).
+  ``unroll`` updates run per loop iteration (lax.scan's unroll): fewer
+  iterations, each a bigger program, at a longer compile.
   """
 
   def one_seed(state, dataset):
     state, metrics = jax.lax.scan(lambda s, _: update(s, dataset), state,
-                                  None, length=chunk_steps)
+                                  None, length=chunk_steps, unroll=unroll)
     return state, jax.tree_util.tree_map(jnp.mean, metrics)
 
   return jax.jit(jax.vmap(one_seed, in_axes=(0, None)), donate_argnums=0)

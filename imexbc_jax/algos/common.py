@@ -59,12 +59,15 @@ def critic_loss(critic: nn.Module, critic_params, observations, actions,
   """
   q_t = networks.ensemble_apply(critic, critic_params, observations, actions)
   td_loss = losses.ensemble_td_loss(q_t, target)
-  # Each sample's Q depends only on its own action, so the gradient of the
-  # batch sum gives every per-sample dQ_i/da at once.
-  dq_da = jax.vmap(
-      jax.grad(lambda p, a: critic.apply(p, observations, a).sum(), argnums=1),
-      in_axes=(0, None))(critic_params, policy_actions)
-  penalty = losses.action_gradient_penalty(dq_da)
+  if penalty_weight:
+    # Each sample's Q depends only on its own action, so the gradient of the
+    # batch sum gives every per-sample dQ_i/da at once.
+    dq_da = jax.vmap(
+        jax.grad(lambda p, a: critic.apply(p, observations, a).sum(),
+                 argnums=1), in_axes=(0, None))(critic_params, policy_actions)
+    penalty = losses.action_gradient_penalty(dq_da)
+  else:  # c = 0 skips the double backward pass, the dearest part of eq. 8.
+    penalty = jnp.zeros((), q_t.dtype)
   loss = td_loss + penalty_weight * penalty
   return loss, dict(critic_loss=loss, td_loss=td_loss, q_grad_penalty=penalty,
                     q_data_mean=q_t.mean(),

@@ -145,21 +145,22 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
     mean, log_std = actor.apply(actor_params, observations)
     return networks.sample_tanh_gaussian(mean, log_std, key)
 
-  def advantages(value_params, batch):
-    v_t = networks.ensemble_apply(value, value_params, batch.observations)
-    v_tp1 = networks.ensemble_apply(value, value_params,
-                                    batch.next_observations)
-    return losses.mis_advantages(batch.rewards, batch.dones, v_t, v_tp1,
-                                 config.gamma)
-
   def value_loss_fn(value_params, batch, initial_observations):
-    adv = advantages(value_params, batch)
-    v_init = networks.ensemble_apply(value, value_params, initial_observations)
+    # One pass of the M heads over [s; s'; s0]: three batches, one matmul per
+    # layer.
+    b = batch.observations.shape[0]
+    v_all = networks.ensemble_apply(
+        value, value_params,
+        jnp.concatenate([batch.observations, batch.next_observations,
+                         initial_observations]))
+    v_t, v_tp1, v_init = v_all[:, :b], v_all[:, b:2 * b], v_all[:, 2 * b:]
+    adv = losses.mis_advantages(batch.rewards, batch.dones, v_t, v_tp1,
+                                config.gamma)
     loss = losses.exbc_value_loss(adv, v_init, config.dice_alpha, config.gamma,
                                   config.max_weight_exponent)
-    return loss, dict(value_loss=loss, v_init_mean=v_init.mean(),
-                      advantage_mean=adv.mean(),
-                      advantage_head_std=adv.std(axis=0).mean())
+    return loss, (adv, dict(value_loss=loss, v_init_mean=v_init.mean(),
+                            advantage_mean=adv.mean(),
+                            advantage_head_std=adv.std(axis=0).mean()))
 
   def actor_loss_fn(actor_params, critic_params, batch, weights, alpha, key):
     # One actor pass serves both the sampled a^ and the dataset action's density.
@@ -193,14 +194,18 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
         state.critic_opt_state, batch, next_actions, next_log_pi,
         penalty_actions, alpha, config.gamma, config.q_grad_penalty)
 
-    # Value heads (eq. 15), all M in one vmapped network.
-    value_grads, value_metrics = jax.grad(value_loss_fn, has_aux=True)(
-        state.value_params, batch, initial_observations)
+    # Value heads (eq. 15), all M in one vmapped network. The eq. 14 weights
+    # come from the same pass, i.e. from the heads before this step's update:
+    # a second pass with the updated heads would cost 2/5 of the value work
+    # for a one-step-older estimate (BUILD_NOTES.md).
+    value_grads, (advantages, value_metrics) = jax.grad(
+        value_loss_fn, has_aux=True)(state.value_params, batch,
+                                     initial_observations)
     value_params, value_opt_state = common.optimizer_step(
         value_opt, value_grads, state.value_opt_state, state.value_params)
 
-    # Actor (eq. 17) with the MIS weights of the updated heads (eq. 14).
-    weights = losses.mis_weights(advantages(value_params, batch),
+    # Actor (eq. 17) with the MIS weights (eq. 14).
+    weights = losses.mis_weights(jax.lax.stop_gradient(advantages),
                                  config.dice_alpha, config.max_weight_exponent)
     actor_grads, (log_pi, actor_metrics) = jax.grad(
         actor_loss_fn, has_aux=True)(state.actor_params, critic_params, batch,

@@ -1,0 +1,42 @@
+"""experiments/bench.py runs tiny on the CPU and prints/writes its format."""
+
+import json
+import os
+import subprocess
+import sys
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_bench_tiny_table_and_json(tmp_path):
+  out = tmp_path / 'bench.json'
+  proc = subprocess.run(
+      [sys.executable, os.path.join(REPO, 'experiments', 'bench.py'),
+       '--config=exbc:mis_heads=2,ensemble_size=2,topk=1,hidden_dims=16x16',
+       '--seeds=2', '--precisions=default,float32', '--task=maze2d',
+       '--dataset_size=2000', '--chunk_steps=10', '--chunks=2',
+       f'--out={out}'],
+      capture_output=True, text=True, timeout=300, check=False)
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  assert ('config | seeds | precision | unroll | upd/s/seed | seed-upd/s'
+          in proc.stdout)
+  payload = json.loads(out.read_text())
+  rows = payload['rows']
+  assert [(r['seeds'], r['precision']) for r in rows] == [
+      (2, 'default'), (2, 'float32')]
+  for r in rows:
+    assert r['updates_per_second_per_seed'] > 0
+    assert r['seed_updates_per_second'] == (
+        r['updates_per_second_per_seed'] * r['seeds'])
+    assert len(r['timed_rates']) == 2
+    assert r['metrics_finite'] is True
+    assert r['device'] == payload['device']
+
+
+def test_bench_rejects_unknown_field():
+  proc = subprocess.run(
+      [sys.executable, os.path.join(REPO, 'experiments', 'bench.py'),
+       '--config=exbc:no_such_field=3'],
+      capture_output=True, text=True, timeout=120, check=False)
+  assert proc.returncode != 0
+  assert 'no_such_field' in proc.stderr
