@@ -40,7 +40,10 @@ from imexbc_jax.types import dataset_from_numpy  # pylint: disable=g-import-not-
 # (obs_dim, act_dim) of the tasks, so the benchmark needs no simulator.
 TASK_SIZES = {'hopper': (11, 3), 'halfcheetah': (17, 6), 'walker2d': (17, 6),
               'maze2d': (4, 2)}
-PRECISIONS = ('default', 'float32', 'tensorfloat32', 'bfloat16')
+# 'bfloat16' is JAX's alias of DEFAULT (TF32 on recent NVIDIA GPUs); true
+# bfloat16 products with float32 accumulation are the BF16_BF16_F32 algorithm.
+PRECISIONS = ('default', 'float32', 'tensorfloat32', 'bfloat16',
+              'BF16_BF16_F32', 'TF32_TF32_F32', 'F32_F32_F32')
 
 _CONFIG = flags.DEFINE_multi_string(
     'config', ['imbc'], 'algo[:field=value,...]; repeat for several.')

@@ -11,6 +11,12 @@ set -uo pipefail
 source experiments/device_setup.sh || exit 1
 steps=$1; shift
 mkdir -p /tmp/figure2
+pack() { (cd /tmp/figure2 && tar czf "$OUT/.figure2.tar.gz" log.txt */eval.csv \
+  */config.json $(ls */summary.json 2>/dev/null) 2>/dev/null \
+  && mv "$OUT/.figure2.tar.gz" "$OUT/figure2.tar.gz"); }
+# Packs every 30 s too, so a run cut by the call's time limit still returns
+# the evaluations it finished.
+(while sleep 30; do pack; done) &
 for spec in "$@"; do
   IFS=: read -r maze algo heads <<<"$spec"
   name="${maze}_${algo}${heads:+_m$heads}"
@@ -22,6 +28,6 @@ for spec in "$@"; do
   # shellcheck disable=SC2086
   python3 -m imexbc_jax.cli "${flags[@]}" ${FIGURE2_FLAGS:-} 2>&1 \
     | grep -E "eval @|step [0-9]+0000/|final|rror" | tee -a /tmp/figure2/log.txt
-  (cd /tmp/figure2 && tar czf "$OUT/figure2.tar.gz" log.txt */summary.json \
-    */eval.csv */config.json 2>/dev/null)
+  pack
 done
+kill %1 2>/dev/null

@@ -115,7 +115,7 @@ def test_tiny_run_end_to_end(tmp_path):
   flagfile.write_text('\n'.join([
       f'--dataset={data}', '--seeds=2', '--steps=40', '--chunk_steps=20',
       '--eval_every=20', '--eval_episodes=3', '--ensemble_size=2', '--topk=1',
-      '--hidden_dims=16,16', '--batch_size=32']))
+      '--hidden_dims=16,16', '--batch_size=32', '--matmul_precision=float32']))
   result = _run([f'--flagfile={flagfile}', f'--workdir={workdir}'], tmp_path)
   assert result.returncode == 0, result.stderr[-3000:]
   summary = json.loads((workdir / 'summary.json').read_text())
@@ -123,6 +123,7 @@ def test_tiny_run_end_to_end(tmp_path):
               'normalized_score', 'seeds', 'steps', 'per_seed_returns'):
     assert key in summary
   assert summary['seeds'] == 2 and summary['steps'] == 40
+  assert summary['matmul_precision'] == 'float32'
   assert len(summary['per_seed_returns']) == 2
   assert summary['score_source'] == 'd4rl'  # not a file of our generator
   np.testing.assert_allclose(
