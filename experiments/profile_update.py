@@ -58,6 +58,10 @@ def main(argv):
       if _TRACE_DIR.value:
         trace_dir = os.path.join(_TRACE_DIR.value,
                                  f'{spec.replace(":", "_")}_s{num_seeds}')
+        os.makedirs(trace_dir, exist_ok=True)
+        # The optimised HLO names every kernel of the trace, with shapes.
+        with open(os.path.join(trace_dir, 'hlo.txt'), 'w') as f:
+          f.write(compiled.as_text())
         with jax.profiler.trace(trace_dir):
           states, _ = chunk(states, dataset)
           jax.block_until_ready(states)
