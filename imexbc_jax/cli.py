@@ -8,6 +8,7 @@ anything is written to the workdir.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import shutil
@@ -55,6 +56,19 @@ _WORKDIR = flags.DEFINE_string('workdir', None, 'Output directory (required).')
 _OVERWRITE = flags.DEFINE_bool('overwrite', False,
                                'Replace the outputs of an earlier run in '
                                '--workdir.')
+_RESUME = flags.DEFINE_bool(
+    'resume', True, 'Continue from the latest checkpoint when --workdir holds '
+    'this same run (same config and dataset); --noresume refuses such a '
+    'workdir instead.')
+_CHECKPOINT_EVERY = flags.DEFINE_integer(
+    'checkpoint_every', None, 'Steps between checkpoints (default 100000); the '
+    'last step and every early stop checkpoint too.')
+_KEEP_CHECKPOINTS = flags.DEFINE_integer('keep_checkpoints', 3,
+                                         'Checkpoints kept in the workdir.')
+_TIME_LIMIT = flags.DEFINE_float(
+    'time_limit_seconds', None, 'Checkpoint and stop (exit status 3) at the '
+    'first chunk boundary after this much wall time; the same command then '
+    'continues the run.')
 _SEED = flags.DEFINE_integer('seed', 0, 'Root seed; seed i of the run uses '
                              'fold_in(key(seed), i).')
 _SEEDS = flags.DEFINE_integer('seeds', None, 'Seeds trained at once (vmap).')
@@ -168,8 +182,16 @@ def build_configs():
   if _WORKDIR.value is None:
     raise UserError('--workdir is required: the directory for metrics, '
                     'summary.json and curve.png')
+  checkpoint_every = _CHECKPOINT_EVERY.value
+  if checkpoint_every is None:
+    # The default, rounded down to whole chunks.
+    chunk = run_values['chunk_steps']
+    checkpoint_every = max(chunk, 100_000 // chunk * chunk)
   try:
     run = train.RunConfig(workdir=_WORKDIR.value, seed=_SEED.value,
+                          checkpoint_every=checkpoint_every,
+                          keep_checkpoints=_KEEP_CHECKPOINTS.value,
+                          time_limit_seconds=_TIME_LIMIT.value,
                           **run_values).validate()
   except ValueError as e:
     raise UserError(str(e)) from None
@@ -177,22 +199,95 @@ def build_configs():
   return module, algo_config, run, dataset
 
 
+# RunConfig fields that do not change what a run computes: a run may be
+# continued with other values of these.
+_RESUMABLE_RUN_FIELDS = ('steps', 'workdir', 'checkpoint_every',
+                         'keep_checkpoints', 'time_limit_seconds')
+
+
 def _check_workdir(workdir: str) -> None:
-  """Refuses to mix two runs' outputs; fails early if nothing can be written."""
-  marker = os.path.join(workdir, 'config.json')
-  if os.path.exists(marker):
-    if not _OVERWRITE.value:
-      raise UserError(f'--workdir={workdir} holds another run (config.json); '
-                      f'choose a new --workdir or pass --overwrite')
-    shutil.rmtree(workdir)
-  elif os.path.isfile(workdir):
+  """Fails early if nothing can be written; refuses a file as workdir."""
+  if os.path.isfile(workdir):
     raise UserError(f'--workdir={workdir} is a file; give a directory')
-  parent = os.path.dirname(os.path.abspath(workdir))
+  parent = os.path.abspath(workdir)
   while not os.path.exists(parent):
     parent = os.path.dirname(parent)
   if not os.access(parent, os.W_OK):
     raise UserError(f'--workdir={workdir}: {parent} is not writable; choose '
                     f'another directory')
+
+
+def run_identity(algo_name, algo_config, run, dataset_name, fingerprint,
+                 task) -> dict:
+  """What makes two invocations the same run (JSON-able)."""
+  run_fields = {k: v for k, v in dataclasses.asdict(run).items()
+                if k not in _RESUMABLE_RUN_FIELDS}
+  return dict(algo=algo_name, algo_config=dataclasses.asdict(algo_config),
+              run=run_fields, dataset=dataset_name,
+              dataset_fingerprint=fingerprint, task=task,
+              matmul_precision=_MATMUL_PRECISION.value)
+
+
+def _first_difference(old, new, prefix=''):
+  """Dotted path and values of the first differing entry of two JSON trees."""
+  if isinstance(old, dict) and isinstance(new, dict):
+    for key in sorted(set(old) | set(new)):
+      found = _first_difference(old.get(key), new.get(key),
+                                f'{prefix}{key}.')
+      if found:
+        return found
+    return None
+  if isinstance(old, (list, tuple)) and isinstance(new, (list, tuple)):
+    old, new = list(old), list(new)
+  return None if old == new else (prefix.rstrip('.'), old, new)
+
+
+def _prepare_workdir(run, identity: dict) -> bool:
+  """Decides between a fresh start and a resume; returns True to resume.
+
+  A workdir with this run's config.json continues from its latest
+  checkpoint; one of another run (or of an older version without an
+  identity) is refused unless --overwrite.
+  """
+  from imexbc_jax import checkpoint  # pylint: disable=g-import-not-at-top
+  workdir = run.workdir
+  marker = os.path.join(workdir, 'config.json')
+  if not os.path.exists(marker):
+    return False
+  if _OVERWRITE.value:
+    shutil.rmtree(workdir)
+    return False
+  try:
+    with open(marker) as f:
+      previous = json.load(f).get('identity')
+  except (OSError, ValueError):
+    previous = None
+  if previous is None:
+    raise UserError(f'--workdir={workdir} holds another run (its config.json '
+                    f'is unreadable or from an older version); choose a new '
+                    f'--workdir or pass --overwrite')
+  difference = _first_difference(previous, json.loads(json.dumps(identity)))
+  if difference:
+    name, old, new = difference
+    raise UserError(f'--workdir={workdir} holds another run: {name} was {old} '
+                    f'there and is {new} now; choose a new --workdir, restore '
+                    f'the old setting, or pass --overwrite')
+  if not _RESUME.value:
+    raise UserError(f'--workdir={workdir} holds this run already and '
+                    f'--noresume was given; drop --noresume to continue it or '
+                    f'pass --overwrite to start again')
+  checkpoint_dir = os.path.join(workdir, checkpoint.SUBDIR)
+  latest = (checkpoint.Checkpointer(workdir).latest_step()
+            if os.path.isdir(checkpoint_dir) else None)
+  if latest is None:
+    # Died before its first checkpoint: nothing to keep.
+    shutil.rmtree(workdir)
+    return False
+  if latest >= run.steps:
+    raise UserError(f'--workdir={workdir} holds this run, finished at step '
+                    f'{latest}; raise --steps beyond {latest} to train on, or '
+                    f'pass --overwrite to start again')
+  return True
 
 
 def _env_sizes(env):
@@ -263,6 +358,10 @@ def run_training() -> dict:
   evaluate = evaluate_lib.make_evaluator(env, algorithm.policy,
                                          run.eval_episodes,
                                          tasks.episode_length(info.task))
+  from imexbc_jax import checkpoint  # pylint: disable=g-import-not-at-top
+  identity = run_identity(algorithm.name, algo_config, run, info.name,
+                          checkpoint.dataset_fingerprint(dataset), info.task)
+  resume = _prepare_workdir(run, identity)
   os.makedirs(run.workdir, exist_ok=True)
   run_info = dict(algo=algorithm.name, dataset=info.name, dataset_path=info.path,
                   task=info.task, score_source=info.score_source,
@@ -272,7 +371,7 @@ def run_training() -> dict:
                   matmul_precision=_MATMUL_PRECISION.value)
   train.write_json_atomic(
       os.path.join(run.workdir, 'config.json'),
-      dict(run=dataclasses.asdict(run),
+      dict(run=dataclasses.asdict(run), identity=identity,
            algo_config=dataclasses.asdict(algo_config), preset=_PRESET.value,
            **run_info))
   logging.info('%s on %s (%d transitions, task %s): %d seeds x %d steps',
@@ -282,7 +381,7 @@ def run_training() -> dict:
       algorithm, dataset, run, evaluate,
       score_fn=lambda r: scores.normalized_score(r, info.task,
                                                  info.score_source),
-      random_return=reference.r_min, run_info=run_info)
+      random_return=reference.r_min, run_info=run_info, resume=resume)
   return summary
 
 
@@ -307,11 +406,19 @@ def _main(argv):
     raise app.UsageError(f'unexpected arguments: {" ".join(argv[1:])}; all '
                          f'options are --flags')
   logging.set_verbosity(logging.INFO)
+  from imexbc_jax import train  # pylint: disable=g-import-not-at-top
   try:
     summary = run_training()
   except UserError as e:
     print(f'imexbc-train: error: {e}', file=sys.stderr)
     sys.exit(2)
+  except train.RunStopped as e:
+    print(f'imexbc-train: {e}', file=sys.stderr)
+    sys.exit(e.exit_code)
+  except train.NonFiniteError as e:
+    print(f'imexbc-train: error: {e}; the checkpoints before it are kept',
+          file=sys.stderr)
+    sys.exit(1)
   _report(summary)
 
 

@@ -14,7 +14,9 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import tempfile
+import threading
 import time
 from typing import Any, Callable, Optional
 
@@ -23,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from imexbc_jax import checkpoint as checkpoint_lib
 from imexbc_jax.types import Dataset
 
 
@@ -36,6 +39,13 @@ class RunConfig:
   eval_every: int = 10_000
   eval_episodes: int = 100
   workdir: str = 'runs/default'
+  # Steps between checkpoints; the final step, a time-limit stop and a
+  # SIGINT/SIGTERM stop always checkpoint too.
+  checkpoint_every: int = 100_000
+  keep_checkpoints: int = 3
+  # Stop cleanly (checkpoint, exit) at the first chunk boundary after this many
+  # seconds of wall time; None runs to the end.
+  time_limit_seconds: Optional[float] = None
 
   def validate(self) -> 'RunConfig':
     """Raises ValueError (one line, with the fix) for impossible settings."""
@@ -54,6 +64,17 @@ class RunConfig:
             f'{self.chunk_steps}: every chunk has the same length so that it '
             f'compiles once; set --chunk_steps to a common divisor such as '
             f'{math.gcd(self.steps, self.eval_every)}')
+    if self.checkpoint_every < 1 or self.checkpoint_every % self.chunk_steps:
+      raise ValueError(
+          f'--checkpoint_every={self.checkpoint_every} must be a positive '
+          f'multiple of --chunk_steps={self.chunk_steps}: checkpoints are '
+          f'written between chunks')
+    if self.keep_checkpoints < 1:
+      raise ValueError(f'--keep_checkpoints must be >= 1, got '
+                       f'{self.keep_checkpoints}')
+    if self.time_limit_seconds is not None and self.time_limit_seconds <= 0:
+      raise ValueError(f'--time_limit_seconds must be > 0, got '
+                       f'{self.time_limit_seconds}')
     if self.eval_episodes < 2:
       raise ValueError(f'--eval_episodes must be >= 2 for a standard error, '
                        f'got {self.eval_episodes}')
@@ -114,11 +135,28 @@ def write_json_atomic(path: str, payload: Any) -> None:
 
 
 class _CsvLog:
-  """Appends rows to a CSV whose header is fixed by the first row."""
+  """Appends rows to a CSV whose header is fixed by the first row.
 
-  def __init__(self, path: str):
+  With ``keep_through_step``, an existing file is continued: rows of steps
+  after it (written after the checkpoint a run resumes from) are dropped.
+  """
+
+  def __init__(self, path: str, keep_through_step: Optional[int] = None):
     self._path = path
     self._fields = None
+    if keep_through_step is not None and os.path.exists(path):
+      with open(path, newline='') as f:
+        reader = csv.DictReader(f)
+        fields = reader.fieldnames
+        rows = [r for r in reader if int(r['step']) <= keep_through_step]
+      if fields:
+        self._fields = list(fields)
+        tmp = path + '.tmp'
+        with open(tmp, 'w', newline='') as f:
+          writer = csv.DictWriter(f, fieldnames=self._fields)
+          writer.writeheader()
+          writer.writerows(rows)
+        os.replace(tmp, path)
 
   def write(self, rows: list[dict]) -> None:
     if not rows:
@@ -143,6 +181,51 @@ def _tensorboard_writer(workdir: str):
 
 class NonFiniteError(RuntimeError):
   """A loss or metric became NaN/inf."""
+
+
+class RunStopped(Exception):
+  """The run stopped early on purpose (time limit or signal) after writing a
+  checkpoint; running the same command again continues it."""
+
+  def __init__(self, step: int, reason: str, exit_code: int):
+    super().__init__(f'stopped at step {step} ({reason}) with a checkpoint; '
+                     f'run the same command again to continue')
+    self.step = step
+    self.reason = reason
+    self.exit_code = exit_code
+
+
+# Test hook: SIGKILL this process right after the checkpoint of this step is
+# written (used to check that a killed run resumes exactly).
+_FAULT_ENV = 'IMEXBC_FAULT_KILL_AFTER_CHECKPOINT'
+
+
+class _StopSignals:
+  """Turns the first SIGINT/SIGTERM into a request to stop at the next chunk
+  boundary; a second one interrupts at once."""
+
+  def __init__(self):
+    self.signal = None
+    self._previous = {}
+
+  def __enter__(self):
+    if threading.current_thread() is threading.main_thread():
+      for signum in (signal.SIGINT, signal.SIGTERM):
+        self._previous[signum] = signal.signal(signum, self._handle)
+    return self
+
+  def _handle(self, signum, frame):
+    del frame
+    if self.signal is not None:
+      raise KeyboardInterrupt
+    self.signal = signum
+    logging.warning('%s received: checkpointing at the end of this chunk '
+                    '(send it again to stop at once)',
+                    signal.Signals(signum).name)
+
+  def __exit__(self, *exc):
+    for signum, handler in self._previous.items():
+      signal.signal(signum, handler)
 
 
 def _check_finite(metrics: dict, step: int) -> None:
@@ -215,7 +298,7 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
           evaluate: Callable[[Any, jax.Array], Any],
           score_fn: Callable[[float], Optional[float]],
           random_return: Optional[float],
-          run_info: dict) -> dict:
+          run_info: dict, resume: bool = True) -> dict:
   """Trains ``run.seeds`` seeds of ``algorithm`` at once and evaluates them.
 
   Args:
@@ -227,9 +310,16 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
     score_fn: return -> normalised score, or None where R_max is unknown.
     random_return: the uniform-random policy's return, for the summary.
     run_info: extra JSON-able facts (dataset name, task, ...) for the summary.
+    resume: continue from the latest checkpoint in ``workdir`` if there is
+      one (the caller has checked that it belongs to this run).
 
   Returns:
     The summary dict, also written to ``workdir/summary.json``.
+
+  Raises:
+    RunStopped: after a checkpoint, on the time limit or SIGINT/SIGTERM.
+    NonFiniteError: a metric became NaN/inf; checkpoints written before the
+      bad chunk stay as they are.
   """
   run.validate()
   workdir = run.workdir
@@ -237,10 +327,8 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
   states = jax.jit(jax.vmap(algorithm.init))(keys)
   train_chunk = make_train_chunk(algorithm.update, run.chunk_steps)
   key_eval = eval_key(run.seed)
-
-  metrics_log = _CsvLog(os.path.join(workdir, 'metrics.csv'))
-  eval_log = _CsvLog(os.path.join(workdir, 'eval.csv'))
-  tb = _tensorboard_writer(workdir)
+  checkpointer = checkpoint_lib.Checkpointer(workdir, run.keep_checkpoints)
+  fault_step = int(os.environ.get(_FAULT_ENV, '-1'))
 
   evals: list[EvalRecord] = []
   compile_seconds = None
@@ -248,7 +336,35 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
   timed_steps = 0
   eval_seconds_total = 0.0
   step = 0
+  resumed_from = checkpointer.latest_step() if resume else None
+  if resumed_from is not None:
+    states, meta = checkpointer.restore(resumed_from, states)
+    step = int(meta['step'])
+    evals = [EvalRecord(e['step'], np.asarray(e['per_seed_mean']),
+                        np.asarray(e['per_seed_se']), e['seconds'])
+             for e in meta['evals']]
+    train_seconds = meta['train_seconds']
+    timed_steps = meta['timed_steps']
+    eval_seconds_total = meta['eval_seconds_total']
+    compile_seconds = meta['compile_seconds']
+    logging.info('resuming from the checkpoint at step %d of %d', step,
+                 run.steps)
+  metrics_log = _CsvLog(os.path.join(workdir, 'metrics.csv'), step)
+  eval_log = _CsvLog(os.path.join(workdir, 'eval.csv'), step)
+  tb = _tensorboard_writer(workdir)
   start = time.time()
+  chunk_compiled = False
+
+  def save_checkpoint():
+    checkpointer.save(step, states, dict(
+        step=step, train_seconds=train_seconds, timed_steps=timed_steps,
+        eval_seconds_total=eval_seconds_total,
+        compile_seconds=compile_seconds,
+        evals=[dict(step=e.step, per_seed_mean=e.per_seed_mean.tolist(),
+                    per_seed_se=e.per_seed_se.tolist(), seconds=e.seconds)
+               for e in evals]))
+    if step == fault_step:
+      os.kill(os.getpid(), signal.SIGKILL)
 
   def run_eval(step):
     t0 = time.time()
@@ -272,37 +388,56 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
                  ' '.join(f'{m:.1f}' for m in mean), seconds)
     return seconds
 
-  while step < run.steps:
-    t0 = time.time()
-    states, metrics = train_chunk(states, dataset)
-    metrics = jax.device_get(metrics)
-    seconds = time.time() - t0
-    step += run.chunk_steps
-    if compile_seconds is None:
-      compile_seconds = seconds  # first chunk: compile + run
-    else:
-      train_seconds += seconds
-      timed_steps += run.chunk_steps
-    metrics = {k: np.asarray(v) for k, v in metrics.items()}
-    _check_finite(metrics, step)
-    metrics_log.write([
-        dict(step=step, seed=i, **{k: float(v[i]) for k, v in metrics.items()})
-        for i in range(run.seeds)])
-    if tb is not None:
-      for name, values in metrics.items():
-        tb.add_scalar(f'train/{name}', float(values.mean()), step)
-    rate = (timed_steps / train_seconds if train_seconds > 0
-            else run.chunk_steps / seconds)
-    eta = (run.steps - step) / rate
-    logging.info(
-        'step %d/%d | %.0f updates/s per seed, %.0f seed-updates/s | ETA %s |'
-        ' critic %.3g actor %.3g alpha %.3g', step, run.steps, rate,
-        rate * run.seeds, _format_eta(eta), metrics['critic_loss'].mean(),
-        metrics['actor_loss'].mean(), metrics['alpha'].mean())
-    if step % run.eval_every == 0 or step == run.steps:
-      eval_seconds_total += run_eval(step)
+  with _StopSignals() as stop:
+    while step < run.steps:
+      t0 = time.time()
+      states, metrics = train_chunk(states, dataset)
+      metrics = jax.device_get(metrics)
+      seconds = time.time() - t0
+      step += run.chunk_steps
+      if not chunk_compiled:  # first chunk of this process: compile + run
+        chunk_compiled = True
+        if compile_seconds is None:
+          compile_seconds = seconds
+      else:
+        train_seconds += seconds
+        timed_steps += run.chunk_steps
+      metrics = {k: np.asarray(v) for k, v in metrics.items()}
+      _check_finite(metrics, step)
+      metrics_log.write([
+          dict(step=step, seed=i,
+               **{k: float(v[i]) for k, v in metrics.items()})
+          for i in range(run.seeds)])
+      if tb is not None:
+        for name, values in metrics.items():
+          tb.add_scalar(f'train/{name}', float(values.mean()), step)
+      rate = (timed_steps / train_seconds if train_seconds > 0
+              else run.chunk_steps / seconds)
+      eta = (run.steps - step) / rate
+      logging.info(
+          'step %d/%d | %.0f updates/s per seed, %.0f seed-updates/s | ETA %s'
+          ' | critic %.3g actor %.3g alpha %.3g', step, run.steps, rate,
+          rate * run.seeds, _format_eta(eta), metrics['critic_loss'].mean(),
+          metrics['actor_loss'].mean(), metrics['alpha'].mean())
+      if step % run.eval_every == 0 or step == run.steps:
+        eval_seconds_total += run_eval(step)
+      out_of_time = (run.time_limit_seconds is not None
+                     and time.time() - start >= run.time_limit_seconds)
+      stopping = (out_of_time or stop.signal is not None) and step < run.steps
+      if step % run.checkpoint_every == 0 or step == run.steps or stopping:
+        save_checkpoint()
+      if stopping:
+        if tb is not None:
+          tb.close()
+        checkpointer.close()
+        if stop.signal is not None:
+          raise RunStopped(step, signal.Signals(stop.signal).name,
+                           128 + int(stop.signal))
+        raise RunStopped(step, f'time limit of {run.time_limit_seconds:g} s',
+                         3)
   if tb is not None:
     tb.close()
+  checkpointer.close()
 
   final = evals[-1]
   final_mean = float(final.per_seed_mean.mean())
@@ -312,6 +447,7 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
       steps=run.steps,
       seed=run.seed,
       eval_episodes=run.eval_episodes,
+      resumed_from_step=resumed_from,
       final_return_mean=final_mean,
       final_return_se=across_seed_se(final.per_seed_mean, final.per_seed_se),
       final_return_se_within_seed=float(np.mean(final.per_seed_se)),
@@ -332,6 +468,7 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
                                    if train_seconds else None),
           first_eval_seconds=evals[0].seconds,
           eval_seconds_total=eval_seconds_total,
+          # This process only, when the run was resumed.
           wall_seconds=time.time() - start,
           device=jax.devices()[0].device_kind,
       ),

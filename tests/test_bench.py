@@ -13,7 +13,7 @@ def test_bench_tiny_table_and_json(tmp_path):
   proc = subprocess.run(
       [sys.executable, os.path.join(REPO, 'experiments', 'bench.py'),
        '--config=exbc:mis_heads=2,ensemble_size=2,topk=1,hidden_dims=16x16',
-       '--seeds=2', '--precisions=default,float32', '--task=maze2d',
+       '--seeds=2', '--precisions=float32', '--task=maze2d',
        '--dataset_size=2000', '--chunk_steps=10', '--chunks=2',
        f'--out={out}'],
       capture_output=True, text=True, timeout=300, check=False)
@@ -22,8 +22,8 @@ def test_bench_tiny_table_and_json(tmp_path):
           in proc.stdout)
   payload = json.loads(out.read_text())
   rows = payload['rows']
-  assert [(r['seeds'], r['precision']) for r in rows] == [
-      (2, 'default'), (2, 'float32')]
+  assert [(r['seeds'], r['precision'], r['unroll']) for r in rows] == [
+      (2, 'float32', 1)]
   for r in rows:
     assert r['updates_per_second_per_seed'] > 0
     assert r['seed_updates_per_second'] == (

@@ -1,0 +1,145 @@
+"""Checkpoints and resume through the CLI, as a user meets them: a run killed
+with SIGKILL after a checkpoint, then stopped by its time limit, then resumed
+to the end, equals an uninterrupted run bit for bit; a workdir of another run
+is refused."""
+
+import os
+import signal
+import subprocess
+import sys
+
+import h5py
+import jax
+import numpy as np
+import pytest
+
+from imexbc_jax import checkpoint
+
+# Evaluation only at the end: the interrupted runs then never compile it.
+TINY = ['--seeds=2', '--steps=40', '--chunk_steps=10', '--eval_every=40',
+        '--eval_episodes=3', '--ensemble_size=2', '--topk=1',
+        '--hidden_dims=16,16', '--batch_size=32', '--checkpoint_every=20']
+
+
+def _run(args, cwd, env_extra=None):
+  env = dict(os.environ, IMEXBC_DATA=str(cwd / 'data'), JAX_PLATFORMS='cpu')
+  env.update(env_extra or {})
+  return subprocess.run([sys.executable, '-m', 'imexbc_jax.cli', *args],
+                        cwd=cwd, env=env, capture_output=True, text=True,
+                        timeout=600)
+
+
+def _write_file(path, n=2000, seed=0):
+  rng = np.random.default_rng(seed)
+  with h5py.File(path, 'w') as f:
+    # Maze2D sizes: its evaluation compiles in a third of hopper's time.
+    f['observations'] = rng.normal(size=(n, 4)).astype(np.float32)
+    f['actions'] = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+    f['rewards'] = rng.normal(size=n).astype(np.float32)
+    terminals = np.zeros(n, bool)
+    terminals[::50] = True
+    f['terminals'] = terminals
+    f['timeouts'] = np.zeros(n, bool)
+
+
+def _final_state(workdir):
+  ckpt = checkpoint.Checkpointer(str(workdir))
+  step = ckpt.latest_step()
+  restored = ckpt._manager.restore(step)  # pylint: disable=protected-access
+  ckpt.close()
+  return step, jax.tree_util.tree_leaves(restored['state'])
+
+
+@pytest.fixture(scope='module')
+def data_file(tmp_path_factory):
+  path = tmp_path_factory.mktemp('data') / 'maze-tiny.hdf5'
+  _write_file(path)
+  return path
+
+
+@pytest.fixture(scope='module')
+def straight_run(tmp_path_factory, data_file):
+  """An uninterrupted run of TINY: (cwd, workdir)."""
+  cwd = tmp_path_factory.mktemp('straight')
+  workdir = cwd / 'a'
+  result = _run([f'--dataset={data_file}', '--env=maze2d-umaze', *TINY,
+                 f'--workdir={workdir}'], cwd)
+  assert result.returncode == 0, result.stderr[-3000:]
+  return cwd, workdir
+
+
+def test_killed_then_time_limited_run_resumes_bit_identical(
+    tmp_path, data_file, straight_run):
+  common = [f'--dataset={data_file}', '--env=maze2d-umaze', *TINY]
+  _, straight_dir = straight_run
+
+  workdir = tmp_path / 'b'
+  args = [*common, f'--workdir={workdir}']
+  killed = _run(args, tmp_path,
+                {'IMEXBC_FAULT_KILL_AFTER_CHECKPOINT': '20'})
+  assert killed.returncode == -signal.SIGKILL
+  assert not (workdir / 'summary.json').exists()
+  assert checkpoint.Checkpointer(str(workdir)).all_steps() == [20]
+
+  # Resumes from 20; a tiny time limit stops it after one chunk, at 30.
+  stopped = _run([*args, '--time_limit_seconds=0.001'], tmp_path)
+  assert stopped.returncode == 3, stopped.stderr[-3000:]
+  assert 'stopped at step 30' in stopped.stderr
+  assert 'resuming from the checkpoint at step 20' in stopped.stderr
+  assert not (workdir / 'summary.json').exists()
+
+  resumed = _run(args, tmp_path)
+  assert resumed.returncode == 0, resumed.stderr[-3000:]
+  assert 'resuming from the checkpoint at step 30' in resumed.stderr
+
+  step_a, leaves_a = _final_state(straight_dir)
+  step_b, leaves_b = _final_state(workdir)
+  assert step_a == step_b == 40
+  assert len(leaves_a) == len(leaves_b) > 10
+  for x, y in zip(leaves_a, leaves_b):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  for name in ('metrics.csv', 'eval.csv'):
+    assert ((straight_dir / name).read_text()
+            == (workdir / name).read_text()), name
+  import json  # pylint: disable=g-import-not-at-top
+  summary_a = json.loads((straight_dir / 'summary.json').read_text())
+  summary_b = json.loads((workdir / 'summary.json').read_text())
+  assert summary_a['per_seed_returns'] == summary_b['per_seed_returns']
+  assert summary_a['curve'] == summary_b['curve']
+  assert summary_b['resumed_from_step'] == 30
+
+  # The finished run is not silently redone; raising --steps extends it.
+  again = _run(args, tmp_path)
+  assert again.returncode == 2
+  assert 'finished at step 40' in again.stderr
+
+
+def _error_line(result):
+  lines = [l for l in result.stderr.splitlines() if 'imexbc-train: error:' in l]
+  assert len(lines) == 1, result.stderr[-2000:]
+  return lines[0]
+
+
+def test_resume_refuses_another_config_or_dataset(tmp_path, data_file,
+                                                  straight_run):
+  cwd, workdir = straight_run
+  common = ['--env=maze2d-umaze', *TINY, f'--workdir={workdir}']
+  before = {p.name: p.stat().st_mtime_ns for p in workdir.iterdir()}
+
+  other_topk = _run([f'--dataset={data_file}', *common, '--topk=2'], cwd)
+  assert other_topk.returncode == 2
+  assert 'algo_config.topk was 1 there and is 2 now' in _error_line(other_topk)
+
+  other_data = tmp_path / 'other.hdf5'
+  _write_file(other_data, seed=1)
+  changed = _run([f'--dataset={other_data}', *common], cwd)
+  assert changed.returncode == 2
+  line = _error_line(changed)
+  assert 'holds another run' in line and 'dataset' in line
+
+  no_resume = _run([f'--dataset={data_file}', *common, '--noresume',
+                    '--steps=60'], cwd)
+  assert no_resume.returncode == 2
+  assert '--noresume' in _error_line(no_resume)
+  # Nothing in the workdir was touched.
+  assert {p.name: p.stat().st_mtime_ns for p in workdir.iterdir()} == before
