@@ -1,0 +1,71 @@
+"""experiments/figure2_report.py: its statistics against NumPy on eval.csv
+files written here, and its table/CSV/plot outputs."""
+
+import csv
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(REPO, 'experiments'))
+
+import figure2_report  # pylint: disable=g-import-not-at-top,wrong-import-position
+
+
+def _write_eval_csv(run_dir, scores, steps):
+  os.makedirs(run_dir)
+  with open(os.path.join(run_dir, 'eval.csv'), 'w', newline='') as f:
+    writer = csv.DictWriter(f, fieldnames=['step', 'seed', 'return_mean',
+                                           'return_se', 'normalized_score',
+                                           'episodes'])
+    writer.writeheader()
+    # Rows out of seed order, as nothing guarantees the order.
+    for t, step in enumerate(steps):
+      for seed in reversed(range(scores.shape[1])):
+        writer.writerow(dict(step=step, seed=seed, return_mean=0.0,
+                             return_se=0.0,
+                             normalized_score=scores[t, seed], episodes=10))
+
+
+def test_statistics_match_numpy(tmp_path):
+  rng = np.random.default_rng(0)
+  scores = rng.normal(50, 10, size=(7, 4))
+  steps = np.arange(1, 8) * 10_000
+  run_dir = tmp_path / 'umaze_exbc_m10'
+  _write_eval_csv(str(run_dir), scores, steps)
+  got_steps, got_scores = figure2_report.load_scores(str(run_dir))
+  np.testing.assert_array_equal(got_steps, steps)
+  np.testing.assert_allclose(got_scores, scores)
+  summary = figure2_report.summarize(got_steps, got_scores)
+  assert summary['seeds'] == 4 and summary['evaluations'] == 7
+  assert summary['last_step'] == 70_000
+  np.testing.assert_allclose(summary['final_mean'], scores[-1].mean())
+  np.testing.assert_allclose(summary['final_std'], scores[-1].std(ddof=1))
+  np.testing.assert_allclose(summary['training_mean'], scores.mean())
+  np.testing.assert_allclose(summary['training_std'],
+                             scores.std(axis=1, ddof=1).mean())
+  np.testing.assert_allclose(summary['last5_mean'], scores[-5:].mean())
+  assert figure2_report.label('umaze_exbc_m10') == ('umaze', 'ExBC M=10')
+  assert figure2_report.label('medium_imbc') == ('medium', 'ImBC')
+
+
+def test_outputs(tmp_path):
+  rng = np.random.default_rng(1)
+  steps = np.arange(1, 4) * 10_000
+  for name in ('umaze_exbc_m1', 'umaze_exbc_m10', 'medium_imbc'):
+    _write_eval_csv(str(tmp_path / 'runs' / name),
+                    rng.normal(50, 10, size=(3, 2)), steps)
+  out = tmp_path / 'out' / 'fig2'
+  proc = subprocess.run(
+      [sys.executable, os.path.join(REPO, 'experiments', 'figure2_report.py'),
+       f'--runs={tmp_path / "runs"}', f'--out={out}'],
+      capture_output=True, text=True, timeout=120, check=False)
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  table = (tmp_path / 'out' / 'fig2.md').read_text().splitlines()
+  assert len(table) == 2 + 3
+  assert '| umaze | ExBC M=10 | 2 | 30,000 |' in '\n'.join(table)
+  with open(tmp_path / 'out' / 'fig2.csv') as f:
+    assert len(list(csv.DictReader(f))) == 3
+  assert (tmp_path / 'out' / 'fig2.png').stat().st_size > 1000
