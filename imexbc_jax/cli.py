@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import shutil
 import sys
@@ -297,22 +296,10 @@ def _env_sizes(env):
 
 
 def _check_cpu_eval_batch(env, num_envs: int) -> None:
-  """jaxlib < 0.11 on CPU deadlocks in MJX's batched Cholesky once the batch
-  is split across a thread pool that the step itself occupies (seen on 2
-  cores). The split happens at batch * nv^3 / 3 >= 2e5."""
-  import jax  # pylint: disable=g-import-not-at-top
-  import jaxlib  # pylint: disable=g-import-not-at-top
-  major_minor = tuple(int(p) for p in jaxlib.__version__.split('.')[:2])
-  if jax.default_backend() != 'cpu' or major_minor >= (0, 11):
-    return
-  nv = int(env.sys.nv)
-  limit = math.ceil(2e5 / (nv ** 3 / 3))
-  if num_envs >= limit:
-    raise UserError(
-        f'--seeds x --eval_episodes = {num_envs} parallel episodes would hang '
-        f'on the CPU with jaxlib {jaxlib.__version__} (batched Cholesky '
-        f'deadlock at >= {limit} envs for this {nv}-dof task); use fewer '
-        f'evaluation episodes, or a GPU')
+  from imexbc_jax.envs import evaluate as evaluate_lib  # pylint: disable=g-import-not-at-top
+  problem = evaluate_lib.cpu_batch_problem(env, num_envs)
+  if problem:
+    raise UserError(f'--seeds x --eval_episodes = {problem}')
 
 
 def run_training() -> dict:
@@ -368,7 +355,8 @@ def run_training() -> dict:
                   dataset_transitions=dataset.size,
                   random_return_provenance=reference.provenance,
                   expert_return=reference.r_max,
-                  matmul_precision=_MATMUL_PRECISION.value)
+                  matmul_precision=_MATMUL_PRECISION.value,
+                  obs_dim=obs_dim, act_dim=act_dim)
   train.write_json_atomic(
       os.path.join(run.workdir, 'config.json'),
       dict(run=dataclasses.asdict(run), identity=identity,

@@ -143,3 +143,55 @@ def test_resume_refuses_another_config_or_dataset(tmp_path, data_file,
   assert '--noresume' in _error_line(no_resume)
   # Nothing in the workdir was touched.
   assert {p.name: p.stat().st_mtime_ns for p in workdir.iterdir()} == before
+
+
+def _eval(args, cwd):
+  env = dict(os.environ, JAX_PLATFORMS='cpu')
+  return subprocess.run([sys.executable, '-m', 'imexbc_jax.eval_cli', *args],
+                        cwd=cwd, env=env, capture_output=True, text=True,
+                        timeout=600)
+
+
+def test_imexbc_eval_reproduces_the_final_evaluation(straight_run):
+  import json  # pylint: disable=g-import-not-at-top
+  cwd, workdir = straight_run
+  result = _eval([f'--workdir={workdir}'], cwd)
+  assert result.returncode == 0, result.stderr[-3000:]
+  assert 'step 40: return' in result.stdout
+  written = json.loads(
+      (workdir / 'evaluations' / 'step_40_episodes_3.json').read_text())
+  summary = json.loads((workdir / 'summary.json').read_text())
+  # Same checkpoint, same evaluation key and episode count as the run's last
+  # evaluation: the same returns.
+  np.testing.assert_allclose(written['per_seed_returns'],
+                             summary['per_seed_returns'], rtol=1e-6)
+  assert written['step'] == 40 and written['episodes'] == 3
+
+  missing = _eval([f'--workdir={workdir}', '--step=30'], cwd)
+  assert missing.returncode == 2
+  assert 'no checkpoint at step 30; it has 20, 40' in missing.stderr
+  nothing = _eval([f'--workdir={cwd / "nowhere"}'], cwd)
+  assert nothing.returncode == 2
+  assert 'holds no run of imexbc-train' in nothing.stderr
+
+
+def test_numpy_policy_matches_the_actor(straight_run):
+  from imexbc_jax import policy  # pylint: disable=g-import-not-at-top
+  _, workdir = straight_run
+  run = policy.load_run(str(workdir))
+  act = policy.numpy_policy(str(workdir), seed=1)
+  obs = np.random.default_rng(0).normal(size=(5, 4)).astype(np.float32)
+  actions = act(obs)
+  assert actions.shape == (5, 2) and actions.dtype == np.float32
+  assert np.all(np.abs(actions) <= 1)
+  params = jax.tree_util.tree_map(lambda x: x[1], run.actor_params)
+  np.testing.assert_allclose(actions, run.algorithm.policy(params, obs),
+                             rtol=1e-6)
+  np.testing.assert_allclose(act(obs[0]), actions[0], rtol=1e-6)
+  # Seed 0 is another policy.
+  assert not np.allclose(policy.numpy_policy(str(workdir), seed=0)(obs),
+                         actions)
+  with pytest.raises(ValueError, match=r'shape \(4,\) or \(B, 4\)'):
+    act(np.zeros(3))
+  with pytest.raises(policy.RunError, match='seeds 0..1'):
+    policy.numpy_policy(str(workdir), seed=2)

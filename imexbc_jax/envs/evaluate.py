@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
+import math
+
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -181,3 +183,23 @@ def summarize(returns) -> dict[str, Any]:
       'episodes': int(n),
       'seeds': int(num_seeds),
   }
+
+
+def cpu_batch_problem(env, num_envs: int):
+  """Why ``num_envs`` parallel episodes would hang here, or None.
+
+  jaxlib < 0.11 on the CPU deadlocks in MJX's batched Cholesky once the batch
+  is split across a thread pool that the step itself occupies (seen on 2
+  cores). The split happens at batch * nv^3 / 3 >= 2e5.
+  """
+  import jaxlib  # pylint: disable=g-import-not-at-top
+  major_minor = tuple(int(p) for p in jaxlib.__version__.split('.')[:2])
+  if jax.default_backend() != 'cpu' or major_minor >= (0, 11):
+    return None
+  nv = int(env.sys.nv)
+  limit = math.ceil(2e5 / (nv ** 3 / 3))
+  if num_envs < limit:
+    return None
+  return (f'{num_envs} parallel episodes would hang on the CPU with jaxlib '
+          f'{jaxlib.__version__} (batched Cholesky deadlock at >= {limit} envs '
+          f'for this {nv}-dof task); use fewer evaluation episodes, or a GPU')

@@ -1,0 +1,111 @@
+"""Trained policies out of a run's workdir, without its dataset.
+
+``load_run(workdir)`` rebuilds the algorithm from ``config.json`` and restores
+the checkpoint; ``numpy_policy(workdir, seed=i)`` gives a plain NumPy-in,
+NumPy-out deterministic policy (the tanh of the actor's mean) for use in any
+other simulator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import numpy as np
+
+from imexbc_jax import algos
+from imexbc_jax import checkpoint as checkpoint_lib
+from imexbc_jax import train
+
+
+class RunError(ValueError):
+  """A workdir that holds no loadable run (one line, with the fix)."""
+
+
+class LoadedRun(NamedTuple):
+  config: dict          # the run's config.json
+  algorithm: Any        # common.Algorithm rebuilt from it
+  step: int             # the checkpoint's step
+  actor_params: Any     # seed-stacked (leading axis S)
+  obs_dim: int
+  act_dim: int
+
+
+def _algo_config(module, values: dict):
+  base = module.default_config()
+  fields = {f.name for f in dataclasses.fields(base)}
+  overrides = {k: tuple(v) if isinstance(v, list) else v
+               for k, v in values.items() if k in fields}
+  return dataclasses.replace(base, **overrides)
+
+
+def load_run(workdir: str, step: Optional[int] = None) -> LoadedRun:
+  """Restores a run's actor parameters (all seeds) from its checkpoint.
+
+  Args:
+    workdir: a ``--workdir`` of ``imexbc-train``.
+    step: the checkpoint to load; the latest when None.
+  Raises:
+    RunError: no config.json, no checkpoint, or no checkpoint ``step``.
+  """
+  marker = os.path.join(workdir, 'config.json')
+  try:
+    with open(marker) as f:
+      config = json.load(f)
+    identity = config['identity']
+  except (OSError, ValueError, KeyError):
+    raise RunError(f'{workdir} holds no run of imexbc-train (no readable '
+                   f'config.json with an identity); give the --workdir of a '
+                   f'training run') from None
+  checkpointer = checkpoint_lib.Checkpointer(workdir)
+  try:
+    steps = checkpointer.all_steps()
+    if not steps:
+      raise RunError(f'{workdir} has no checkpoint yet; train longer or give '
+                     f'another --workdir')
+    if step is None:
+      step = max(steps)
+    elif step not in steps:
+      raise RunError(f'{workdir} has no checkpoint at step {step}; it has '
+                     f'{", ".join(map(str, sorted(steps)))}')
+    module = algos.get(identity['algo'])
+    algo_config = _algo_config(module, identity['algo_config'])
+    obs_dim, act_dim = config['obs_dim'], config['act_dim']
+    algorithm = module.make(algo_config, obs_dim, act_dim)
+    seeds = identity['run']['seeds']
+    like = jax.eval_shape(jax.vmap(algorithm.init),
+                          train.seed_keys(identity['run']['seed'], seeds))
+    states, _ = checkpointer.restore(step, like)
+  finally:
+    checkpointer.close()
+  return LoadedRun(config=config, algorithm=algorithm, step=step,
+                   actor_params=algorithm.actor_params(states),
+                   obs_dim=obs_dim, act_dim=act_dim)
+
+
+def numpy_policy(workdir: str, seed: int = 0,
+                 step: Optional[int] = None) -> Callable[[np.ndarray],
+                                                         np.ndarray]:
+  """A deterministic policy of seed ``seed``: obs (obs_dim,) or (B, obs_dim)
+  float -> actions of the same leading shape in [-1, 1], as NumPy float32."""
+  run = load_run(workdir, step)
+  num_seeds = jax.tree_util.tree_leaves(run.actor_params)[0].shape[0]
+  if not 0 <= seed < num_seeds:
+    raise RunError(f'seed {seed} is not in the run: it trained seeds '
+                   f'0..{num_seeds - 1}')
+  params = jax.tree_util.tree_map(lambda x: x[seed], run.actor_params)
+  apply = jax.jit(run.algorithm.policy)
+
+  def act(observations) -> np.ndarray:
+    obs = np.asarray(observations, np.float32)
+    if obs.shape[-1:] != (run.obs_dim,) or obs.ndim not in (1, 2):
+      raise ValueError(f'observations must have shape ({run.obs_dim},) or '
+                       f'(B, {run.obs_dim}), got {obs.shape}')
+    batch = obs[None] if obs.ndim == 1 else obs
+    actions = np.asarray(apply(params, batch), np.float32)
+    return actions[0] if obs.ndim == 1 else actions
+
+  return act
