@@ -1,19 +1,17 @@
 """Checkpoints and resume through the CLI, as a user meets them: a run killed
 with SIGKILL after a checkpoint, then stopped by its time limit, then resumed
 to the end, equals an uninterrupted run bit for bit; a workdir of another run
-is refused."""
+is refused; imexbc-eval and the NumPy policy load the policy back."""
 
-import os
 import signal
-import subprocess
-import sys
 
-import h5py
 import jax
 import numpy as np
 import pytest
 
 from imexbc_jax import checkpoint
+
+import cli_helpers
 
 # Evaluation only at the end: the interrupted runs then never compile it.
 TINY = ['--seeds=2', '--steps=40', '--chunk_steps=10', '--eval_every=40',
@@ -22,24 +20,12 @@ TINY = ['--seeds=2', '--steps=40', '--chunk_steps=10', '--eval_every=40',
 
 
 def _run(args, cwd, env_extra=None):
-  env = dict(os.environ, IMEXBC_DATA=str(cwd / 'data'), JAX_PLATFORMS='cpu')
-  env.update(env_extra or {})
-  return subprocess.run([sys.executable, '-m', 'imexbc_jax.cli', *args],
-                        cwd=cwd, env=env, capture_output=True, text=True,
-                        timeout=600)
+  return cli_helpers.run_module('imexbc_jax.cli', args, cwd, env_extra)
 
 
-def _write_file(path, n=2000, seed=0):
-  rng = np.random.default_rng(seed)
-  with h5py.File(path, 'w') as f:
-    # Maze2D sizes: its evaluation compiles in a third of hopper's time.
-    f['observations'] = rng.normal(size=(n, 4)).astype(np.float32)
-    f['actions'] = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
-    f['rewards'] = rng.normal(size=n).astype(np.float32)
-    terminals = np.zeros(n, bool)
-    terminals[::50] = True
-    f['terminals'] = terminals
-    f['timeouts'] = np.zeros(n, bool)
+def _write_file(path, seed=0):
+  # Maze2D sizes: its evaluation compiles in a third of hopper's time.
+  cli_helpers.write_d4rl_file(path, n=2000, obs_dim=4, act_dim=2, seed=seed)
 
 
 def _final_state(workdir):
@@ -114,10 +100,7 @@ def test_killed_then_time_limited_run_resumes_bit_identical(
   assert 'finished at step 40' in again.stderr
 
 
-def _error_line(result):
-  lines = [l for l in result.stderr.splitlines() if 'imexbc-train: error:' in l]
-  assert len(lines) == 1, result.stderr[-2000:]
-  return lines[0]
+_error_line = cli_helpers.error_line
 
 
 def test_resume_refuses_another_config_or_dataset(tmp_path, data_file,
@@ -146,10 +129,7 @@ def test_resume_refuses_another_config_or_dataset(tmp_path, data_file,
 
 
 def _eval(args, cwd):
-  env = dict(os.environ, JAX_PLATFORMS='cpu')
-  return subprocess.run([sys.executable, '-m', 'imexbc_jax.eval_cli', *args],
-                        cwd=cwd, env=env, capture_output=True, text=True,
-                        timeout=600)
+  return cli_helpers.run_module('imexbc_jax.eval_cli', args, cwd)
 
 
 def test_imexbc_eval_reproduces_the_final_evaluation(straight_run):

@@ -2,39 +2,20 @@
 no output; a tiny run writes the summary, CSVs and the curve."""
 
 import json
-import os
-import subprocess
-import sys
 
-import h5py
 import numpy as np
 import pytest
 
+import cli_helpers
+
 
 def _run(args, cwd, env_extra=None, timeout=600):
-  env = dict(os.environ, IMEXBC_DATA=str(cwd / 'data'), JAX_PLATFORMS='cpu')
-  env.update(env_extra or {})
-  return subprocess.run([sys.executable, '-m', 'imexbc_jax.cli', *args],
-                        cwd=cwd, env=env, capture_output=True, text=True,
-                        timeout=timeout)
+  return cli_helpers.run_module('imexbc_jax.cli', args, cwd, env_extra,
+                                timeout)
 
 
-def _write_file(path, n=300, obs_dim=11, act_dim=3, seed=0):
-  rng = np.random.default_rng(seed)
-  with h5py.File(path, 'w') as f:
-    f['observations'] = rng.normal(size=(n, obs_dim)).astype(np.float32)
-    f['actions'] = rng.uniform(-1, 1, (n, act_dim)).astype(np.float32)
-    f['rewards'] = rng.normal(size=n).astype(np.float32)
-    terminals = np.zeros(n, bool)
-    terminals[::50] = True
-    f['terminals'] = terminals
-    f['timeouts'] = np.zeros(n, bool)
-
-
-def _error_line(result):
-  lines = [l for l in result.stderr.splitlines() if 'imexbc-train: error:' in l]
-  assert len(lines) == 1, result.stderr[-2000:]
-  return lines[0]
+_write_file = cli_helpers.write_d4rl_file
+_error_line = cli_helpers.error_line
 
 
 @pytest.fixture
