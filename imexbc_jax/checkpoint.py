@@ -2,8 +2,9 @@
 
 One checkpoint holds the whole seed-stacked train state (parameters,
 optimiser states, target critics, temperature, PRNG keys, step) and a JSON of
-what the loop needs to continue exactly: the step, the evaluation history,
-timing totals, the run's config and the dataset's fingerprint.
+what the loop needs to continue exactly: the step, the evaluation history and
+timing totals. What makes a run the same run (config, dataset fingerprint)
+lives in the workdir's config.json.
 
 orbax writes each step into a temporary directory and renames it only once
 the write has finished, so a save that dies half-way never appears as a
@@ -86,12 +87,6 @@ class Checkpointer:
           state=ocp.args.StandardRestore(abstract),
           meta=ocp.args.JsonRestore()))
     return restored['state'], restored['meta']
-
-  def restore_meta(self, step: int) -> dict:
-    with _quiet():
-      restored = self._manager.restore(
-          step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
-    return restored['meta']
 
   def close(self) -> None:
     with _quiet():

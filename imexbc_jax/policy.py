@@ -60,6 +60,9 @@ def load_run(workdir: str, step: Optional[int] = None) -> LoadedRun:
     raise RunError(f'{workdir} holds no run of imexbc-train (no readable '
                    f'config.json with an identity); give the --workdir of a '
                    f'training run') from None
+  if not os.path.isdir(os.path.join(workdir, checkpoint_lib.SUBDIR)):
+    raise RunError(f'{workdir} has no checkpoint yet; train longer or give '
+                   f'another --workdir')
   checkpointer = checkpoint_lib.Checkpointer(workdir)
   try:
     steps = checkpointer.all_steps()

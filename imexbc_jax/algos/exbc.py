@@ -197,7 +197,7 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
     # Value heads (eq. 15), all M in one vmapped network. The eq. 14 weights
     # come from the same pass, i.e. from the heads before this step's update:
     # a second pass with the updated heads would cost 2/5 of the value work
-    # for a one-step-older estimate (BUILD_NOTES.md).
+    # for an estimate only one step newer (BUILD_NOTES.md).
     value_grads, (advantages, value_metrics) = jax.grad(
         value_loss_fn, has_aux=True)(state.value_params, batch,
                                      initial_observations)
