@@ -14,7 +14,6 @@ from imexbc_jax import networks
 from imexbc_jax import train
 from imexbc_jax.algos import common
 from imexbc_jax.algos import iql
-from imexbc_jax.types import dataset_from_numpy
 
 RNG = np.random.default_rng(5)
 OBS, ACT = 4, 2
@@ -83,59 +82,18 @@ def test_awr_actor_loss_matches_numpy():
   np.testing.assert_array_equal(grad_w, np.zeros(64))
 
 
-def _random_dataset(n=2000, seed=0):
-  rng = np.random.default_rng(seed)
-  return dataset_from_numpy(
-      rng.normal(size=(n, OBS)), rng.uniform(-1, 1, (n, ACT)),
-      rng.normal(size=n), rng.normal(size=(n, OBS)),
-      (rng.uniform(size=n) < 0.05), np.zeros(n, bool))
-
-
-# XLA's CPU backend optimisations double compile times that dominate this
-# file, for programs that then run only a few hundred tiny steps.
-_FAST_COMPILE = {'xla_backend_optimization_level': 0}
-
-
-def _compile(fn, *args):
-  return fn.lower(*args).compile(_FAST_COMPILE)
-
-
 @pytest.fixture(scope='module')
-def setup():
-  """One compiled init and one compiled single-update step (seed axis 2)
-  serve every test; a Python loop of steps costs a few ms a step."""
-  algo = iql.make(SMALL, OBS, ACT)
-  data = _random_dataset()
-  init_one = _compile(jax.jit(algo.init), jax.random.PRNGKey(0))
-  # keys (S,) -> states with a seed axis, stacked on the host (vmap(init)
-  # compiles in twice the time).
-  init = lambda keys: jax.device_put(jax.tree_util.tree_map(
-      lambda *x: np.stack(x), *[init_one(k) for k in keys]))
-  # A compiled chunk accepts only these shapes: it cannot recompile.
-  step = _compile(train.make_train_chunk(algo.update, 1),
-                  init(train.seed_keys(0, 2)), data)
-  return algo, step, data, init
+def setup(single_update):
+  return single_update(iql.make(SMALL, OBS, ACT), OBS, ACT)
 
 
 def _leaves(tree):
   return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
 
 
-def _run(setup, seed, steps=200):
-  """``steps`` updates of two seeds; returns (states, metrics (steps, 2))."""
-  _, step, data, init = setup
-  states = init(train.seed_keys(seed, 2))
-  history = []
-  for _ in range(steps):
-    states, metrics = step(states, data)
-    history.append(metrics)
-  return states, {k: np.stack([np.asarray(m[k]) for m in history])
-                  for k in history[0]}
-
-
 def test_training_is_finite_and_deterministic(setup):
   algo, step, data, _ = setup
-  runs = [_run(setup, 7), _run(setup, 7), _run(setup, 8, steps=10)]
+  runs = [setup.run(7), setup.run(7), setup.run(8, steps=10)]
   (states, metrics), (states2, metrics2) = runs[0], runs[1]
   for a, b in zip(_leaves(states) + _leaves(metrics),
                   _leaves(states2) + _leaves(metrics2)):
@@ -200,7 +158,7 @@ def reference(state, data):
   return v_params, q_params, pi_params, target
 
 
-def test_one_update_follows_the_equations_in_order(setup):
+def test_one_update_follows_the_equations_in_order(setup, fast_compile):
   """V from target Q, then Q from the updated V(s'), then the actor from
   target Q and the updated V, then Polyak targets: recomputed by hand."""
   _, step, data, init = setup
@@ -209,8 +167,8 @@ def test_one_update_follows_the_equations_in_order(setup):
   # one shows.
   states = states.replace(target_critic_params=jax.tree_util.tree_map(
       lambda x: 1.3 * x, states.critic_params))
-  expected = _compile(jax.jit(jax.vmap(reference, in_axes=(0, None))),
-                      states, data)(states, data)
+  expected = fast_compile(jax.jit(jax.vmap(reference, in_axes=(0, None))),
+                          states, data)(states, data)
   new, _ = step(states, data)  # donates ``states``
   v_params, q_params, pi_params, target = expected
   for got, want in ((new.value_params, v_params), (new.critic_params, q_params),

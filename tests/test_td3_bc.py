@@ -14,7 +14,6 @@ from imexbc_jax import networks
 from imexbc_jax import train
 from imexbc_jax.algos import common
 from imexbc_jax.algos import td3_bc
-from imexbc_jax.types import dataset_from_numpy
 
 RNG = np.random.default_rng(11)
 OBS, ACT = 4, 2
@@ -83,38 +82,9 @@ def test_bellman_target_matches_numpy(n):
                              rtol=1e-5, atol=1e-6)
 
 
-def _random_dataset(n=2000, seed=0):
-  rng = np.random.default_rng(seed)
-  return dataset_from_numpy(
-      rng.normal(size=(n, OBS)), rng.uniform(-1, 1, (n, ACT)),
-      rng.normal(size=n), rng.normal(size=(n, OBS)),
-      (rng.uniform(size=n) < 0.05), np.zeros(n, bool))
-
-
-# XLA's CPU backend optimisations double compile times that dominate this
-# file, for programs that then run only a few hundred tiny steps.
-_FAST_COMPILE = {'xla_backend_optimization_level': 0}
-
-
-def _compile(fn, *args):
-  return fn.lower(*args).compile(_FAST_COMPILE)
-
-
 @pytest.fixture(scope='module')
-def setup():
-  """One compiled init and one compiled single-update step (seed axis 2)
-  serve every test; a Python loop of steps costs a few ms a step."""
-  algo = td3_bc.make(SMALL, OBS, ACT)
-  data = _random_dataset()
-  init_one = _compile(jax.jit(algo.init), jax.random.PRNGKey(0))
-  # keys (S,) -> states with a seed axis, stacked on the host (vmap(init)
-  # compiles in twice the time).
-  init = lambda keys: jax.device_put(jax.tree_util.tree_map(
-      lambda *x: np.stack(x), *[init_one(k) for k in keys]))
-  # A compiled chunk accepts only these shapes: it cannot recompile.
-  step = _compile(train.make_train_chunk(algo.update, 1),
-                  init(train.seed_keys(0, 2)), data)
-  return algo, step, data, init
+def setup(single_update):
+  return single_update(td3_bc.make(SMALL, OBS, ACT), OBS, ACT)
 
 
 def _leaves(tree):
@@ -125,21 +95,9 @@ def _adam_count(opt_state):
   return np.asarray(opt_state[0].count)
 
 
-def _run(setup, seed, steps=200):
-  """``steps`` updates of two seeds; returns (states, metrics (steps, 2))."""
-  _, step, data, init = setup
-  states = init(train.seed_keys(seed, 2))
-  history = []
-  for _ in range(steps):
-    states, metrics = step(states, data)
-    history.append(metrics)
-  return states, {k: np.stack([np.asarray(m[k]) for m in history])
-                  for k in history[0]}
-
-
 def test_training_is_finite_and_deterministic(setup):
   algo, step, data, _ = setup
-  runs = [_run(setup, 7), _run(setup, 7), _run(setup, 8, steps=10)]
+  runs = [setup.run(7), setup.run(7), setup.run(8, steps=10)]
   (states, metrics), (states2, metrics2) = runs[0], runs[1]
   for a, b in zip(_leaves(states) + _leaves(metrics),
                   _leaves(states2) + _leaves(metrics2)):
@@ -223,15 +181,15 @@ def reference(state, data):
           polyak(pi_params, state.target_actor_params))
 
 
-def test_one_update_follows_the_equations(setup):
+def test_one_update_follows_the_equations(setup, fast_compile):
   _, step, data, init = setup
   states = init(train.seed_keys(4, 2))
   # Targets unlike the online networks, so that using the wrong one shows.
   scale = lambda t: jax.tree_util.tree_map(lambda x: 1.3 * x, t)
   states = states.replace(target_critic_params=scale(states.critic_params),
                           target_actor_params=scale(states.actor_params))
-  expected = _compile(jax.jit(jax.vmap(reference, in_axes=(0, None))),
-                      states, data)(states, data)
+  expected = fast_compile(jax.jit(jax.vmap(reference, in_axes=(0, None))),
+                          states, data)(states, data)
   new, _ = step(states, data)  # step 0: a delayed step; donates ``states``
   got = (new.critic_params, new.actor_params, new.target_critic_params,
          new.target_actor_params)

@@ -1,11 +1,13 @@
-"""Pieces every ensemble actor-critic here shares: batch sampling, the eq. 8
-critic step, the eq. 7 temperature step and optimiser application."""
+"""Pieces every ensemble actor-critic here shares: config checks, state
+initialisation, batch sampling, the eq. 8 critic step, the eq. 7 temperature
+step and optimiser application."""
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Callable, Tuple
+from typing import Any, NamedTuple, Callable, Optional, Tuple
 
 import flax.linen as nn
+import flax.struct
 import jax
 import jax.numpy as jnp
 import optax
@@ -25,6 +27,121 @@ class Algorithm(NamedTuple):
   # (actor_params, observations (B, obs)) -> deterministic actions (B, act).
   policy: Callable[[Any, jax.Array], jax.Array]
   actor_params: Callable[[Any], Any]
+
+
+# Checks of config fields that several algorithms share: field -> (is_invalid,
+# message). The predicates are the modules' original ones word for word (NaN
+# handling included), and the messages reach users through the CLI.
+_SHARED_CHECKS = {
+    'ensemble_size': (lambda c: c.ensemble_size < 1,
+                      'ensemble_size must be >= 1, got {c.ensemble_size}'),
+    'topk': (lambda c: not 1 <= c.topk <= c.ensemble_size,
+             'topk={c.topk} must lie in [1, ensemble_size={c.ensemble_size}]'
+             ': topK averages the K smallest of the N critics'),
+    'lambda_': (lambda c: not 0.0 <= c.lambda_ <= 1.0,
+                'lambda_ must lie in [0, 1], got {c.lambda_}'),
+    'gamma': (lambda c: not 0.0 <= c.gamma < 1.0,
+              'gamma must lie in [0, 1), got {c.gamma}'),
+    'batch_size': (lambda c: c.batch_size < 1,
+                   'batch_size must be >= 1, got {c.batch_size}'),
+    'hidden_dims': (lambda c: not c.hidden_dims or min(c.hidden_dims) < 1,
+                    'hidden_dims must be positive, got {c.hidden_dims}'),
+    'tau': (lambda c: not 0.0 < c.tau <= 1.0,
+            'tau must lie in (0, 1], got {c.tau}'),
+    'init_alpha': (lambda c: c.init_alpha <= 0,
+                   'init_alpha must be > 0, got {c.init_alpha}'),
+}
+
+
+def validate_shared(config, *fields: str) -> None:
+  """Raises ValueError for the first of ``fields`` that is invalid.
+
+  Each caller lists its fields in its own order, so that a config with
+  several errors still reports the same one first. Names ending in ``_lr``
+  are learning rates, which must be > 0.
+  """
+  for field in fields:
+    if field.endswith('_lr'):
+      value = getattr(config, field)
+      if value <= 0:
+        raise ValueError(f'{field} must be > 0, got {value}')
+    else:
+      is_invalid, message = _SHARED_CHECKS[field]
+      if is_invalid(config):
+        raise ValueError(message.format(c=config))
+
+
+@flax.struct.dataclass
+class SoftActorCriticState:
+  """What one seed of SAC-N, EDAC or CQL carries between updates (a pytree).
+
+  Field names and order are the checkpoint layout: keep them.
+  """
+  actor_params: Any
+  critic_params: Any         # leading axis N (ensemble)
+  target_critic_params: Any  # leading axis N
+  log_alpha: jax.Array
+  actor_opt_state: Any
+  critic_opt_state: Any
+  alpha_opt_state: Any
+  key: jax.Array
+  step: jax.Array
+
+
+def init_inputs(obs_dim: int, act_dim: int) -> Tuple[jax.Array, jax.Array]:
+  """Zero (1, obs) and (1, act) inputs that fix the networks' shapes."""
+  return (jnp.zeros((1, obs_dim), jnp.float32),
+          jnp.zeros((1, act_dim), jnp.float32))
+
+
+def init_actor_critic(actor: nn.Module, critic: nn.Module, ensemble_size: int,
+                      k_actor: jax.Array, k_critic: jax.Array, obs, act,
+                      actor_opt: optax.GradientTransformation,
+                      critic_opt: optax.GradientTransformation) -> dict:
+  """The train-state fields of an actor and an N-critic ensemble: params,
+  target critics and optimiser states, keyed by field name.
+
+  The caller splits the keys, so each algorithm keeps its own split.
+  """
+  actor_params = actor.init(k_actor, obs)
+  critic_params = networks.ensemble_init(critic, k_critic, ensemble_size, obs,
+                                         act)
+  return dict(
+      actor_params=actor_params,
+      critic_params=critic_params,
+      # A copy: the train state is donated, and one buffer cannot be
+      # donated twice.
+      target_critic_params=jax.tree_util.tree_map(jnp.array, critic_params),
+      actor_opt_state=actor_opt.init(actor_params),
+      critic_opt_state=critic_opt.init(critic_params))
+
+
+def init_temperature(init_alpha: float,
+                     alpha_opt: optax.GradientTransformation) -> dict:
+  """The ``log_alpha`` and ``alpha_opt_state`` fields of a SAC temperature."""
+  log_alpha = jnp.asarray(jnp.log(init_alpha), jnp.float32)
+  return dict(log_alpha=log_alpha, alpha_opt_state=alpha_opt.init(log_alpha))
+
+
+def target_entropy(configured: Optional[float], act_dim: int) -> float:
+  """The configured target entropy, or SAC's usual -|A| when None."""
+  return -float(act_dim) if configured is None else float(configured)
+
+
+def tanh_gaussian_sampler(actor: nn.Module):
+  """(actor_params, observations, key) -> (a ~ pi(s), log pi(a|s))."""
+  def sample(actor_params, observations, key):
+    mean, log_std = actor.apply(actor_params, observations)
+    return networks.sample_tanh_gaussian(mean, log_std, key)
+  return sample
+
+
+def tanh_gaussian_mode(actor: nn.Module):
+  """The deterministic policy of a tanh-Gaussian actor: tanh(mean)."""
+  def policy(actor_params, observations):
+    mean, _ = actor.apply(actor_params, observations)
+    return jnp.tanh(mean)
+  return policy
 
 
 def sample_batch(dataset: Dataset, key: jax.Array, batch_size: int) -> Transition:

@@ -32,11 +32,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Optional, Tuple
+from typing import Optional, Tuple
 
 import chex
 import flax.linen as nn
-import flax.struct
 import jax
 import jax.numpy as jnp
 import optax
@@ -90,21 +89,9 @@ class CQLConfig:
 
   def validate(self) -> 'CQLConfig':
     """Raises ValueError with one line for impossible combinations."""
-    if self.ensemble_size < 1:
-      raise ValueError(f'ensemble_size must be >= 1, got {self.ensemble_size}')
-    if not 0.0 <= self.gamma < 1.0:
-      raise ValueError(f'gamma must lie in [0, 1), got {self.gamma}')
-    if self.batch_size < 1:
-      raise ValueError(f'batch_size must be >= 1, got {self.batch_size}')
-    if not self.hidden_dims or min(self.hidden_dims) < 1:
-      raise ValueError(f'hidden_dims must be positive, got {self.hidden_dims}')
-    for name in ('actor_lr', 'critic_lr', 'alpha_lr'):
-      if getattr(self, name) <= 0:
-        raise ValueError(f'{name} must be > 0, got {getattr(self, name)}')
-    if not 0.0 < self.tau <= 1.0:
-      raise ValueError(f'tau must lie in (0, 1], got {self.tau}')
-    if self.init_alpha <= 0:
-      raise ValueError(f'init_alpha must be > 0, got {self.init_alpha}')
+    common.validate_shared(self, 'ensemble_size', 'gamma', 'batch_size',
+                           'hidden_dims', 'actor_lr', 'critic_lr', 'alpha_lr',
+                           'tau', 'init_alpha')
     if self.cql_alpha < 0:
       raise ValueError(f'cql_alpha must be >= 0 (0 is plain SAC), got '
                        f'{self.cql_alpha}')
@@ -120,18 +107,8 @@ def default_config() -> CQLConfig:
   return CQLConfig()
 
 
-@flax.struct.dataclass
-class TrainState:
-  """Everything one seed carries between updates (a pytree)."""
-  actor_params: Any
-  critic_params: Any         # leading axis N (ensemble)
-  target_critic_params: Any  # leading axis N
-  log_alpha: jax.Array
-  actor_opt_state: Any
-  critic_opt_state: Any
-  alpha_opt_state: Any
-  key: jax.Array
-  step: jax.Array
+# Everything one seed carries between updates; the same fields as SAC-N's.
+TrainState = common.SoftActorCriticState
 
 
 Algorithm = common.Algorithm
@@ -244,8 +221,7 @@ def make(config: CQLConfig, obs_dim: int, act_dim: int) -> Algorithm:
   config.validate()
   actor = networks.TanhGaussianActor(config.hidden_dims, act_dim)
   critic = networks.StateActionScalar(config.hidden_dims)
-  target_entropy = (-float(act_dim) if config.target_entropy is None
-                    else float(config.target_entropy))
+  target_entropy = common.target_entropy(config.target_entropy, act_dim)
   actor_opt = optax.adam(config.actor_lr)
   critic_opt = optax.adam(config.critic_lr)
   alpha_opt = optax.adam(config.alpha_lr)
@@ -255,22 +231,11 @@ def make(config: CQLConfig, obs_dim: int, act_dim: int) -> Algorithm:
 
   def init(key: jax.Array) -> TrainState:
     key, k_actor, k_critic = jax.random.split(key, 3)
-    obs = jnp.zeros((1, obs_dim), jnp.float32)
-    act = jnp.zeros((1, act_dim), jnp.float32)
-    actor_params = actor.init(k_actor, obs)
-    critic_params = networks.ensemble_init(critic, k_critic, n_members, obs,
-                                           act)
-    log_alpha = jnp.asarray(jnp.log(config.init_alpha), jnp.float32)
+    obs, act = common.init_inputs(obs_dim, act_dim)
     return TrainState(
-        actor_params=actor_params,
-        critic_params=critic_params,
-        # A copy: the train state is donated, and one buffer cannot be
-        # donated twice.
-        target_critic_params=jax.tree_util.tree_map(jnp.array, critic_params),
-        log_alpha=log_alpha,
-        actor_opt_state=actor_opt.init(actor_params),
-        critic_opt_state=critic_opt.init(critic_params),
-        alpha_opt_state=alpha_opt.init(log_alpha),
+        **common.init_actor_critic(actor, critic, n_members, k_actor,
+                                   k_critic, obs, act, actor_opt, critic_opt),
+        **common.init_temperature(config.init_alpha, alpha_opt),
         key=key,
         step=jnp.zeros((), jnp.int32),
     )
@@ -364,9 +329,6 @@ def make(config: CQLConfig, obs_dim: int, act_dim: int) -> Algorithm:
                    **actor_metrics)
     return new_state, metrics
 
-  def policy(actor_params, observations):
-    mean, _ = actor.apply(actor_params, observations)
-    return jnp.tanh(mean)
-
   return Algorithm(name=NAME, config=config, init=init, update=update,
-                   policy=policy, actor_params=lambda s: s.actor_params)
+                   policy=common.tanh_gaussian_mode(actor),
+                   actor_params=lambda s: s.actor_params)

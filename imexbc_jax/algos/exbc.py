@@ -56,29 +56,17 @@ class ExBCConfig:
 
   def validate(self) -> 'ExBCConfig':
     """Raises ValueError with one line for impossible combinations."""
-    if self.ensemble_size < 1:
-      raise ValueError(f'ensemble_size must be >= 1, got {self.ensemble_size}')
-    if not 1 <= self.topk <= self.ensemble_size:
-      raise ValueError(
-          f'topk={self.topk} must lie in [1, ensemble_size={self.ensemble_size}]'
-          ': topK averages the K smallest of the N critics')
+    # In this order, so that a config with several errors reports the same
+    # one first as before.
+    common.validate_shared(self, 'ensemble_size', 'topk')
     if self.mis_heads < 1:
       raise ValueError(f'mis_heads must be >= 1 (1 is single importance '
                        f'sampling), got {self.mis_heads}')
-    if not 0.0 <= self.lambda_ <= 1.0:
-      raise ValueError(f'lambda_ must lie in [0, 1], got {self.lambda_}')
-    if not 0.0 <= self.gamma < 1.0:
-      raise ValueError(f'gamma must lie in [0, 1), got {self.gamma}')
+    common.validate_shared(self, 'lambda_', 'gamma')
     if self.dice_alpha <= 0:
       raise ValueError(f'dice_alpha must be > 0, got {self.dice_alpha}')
-    if self.batch_size < 1:
-      raise ValueError(f'batch_size must be >= 1, got {self.batch_size}')
-    if not 0.0 < self.tau <= 1.0:
-      raise ValueError(f'tau must lie in (0, 1], got {self.tau}')
-    if self.init_alpha <= 0:
-      raise ValueError(f'init_alpha must be > 0, got {self.init_alpha}')
-    if not self.hidden_dims or min(self.hidden_dims) < 1:
-      raise ValueError(f'hidden_dims must be positive, got {self.hidden_dims}')
+    common.validate_shared(self, 'batch_size', 'tau', 'init_alpha',
+                           'hidden_dims')
     return self
 
 
@@ -108,8 +96,7 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
   actor = networks.TanhGaussianActor(config.hidden_dims, act_dim)
   critic = networks.StateActionScalar(config.hidden_dims)
   value = networks.StateScalar(config.hidden_dims)
-  target_entropy = (-float(act_dim) if config.target_entropy is None
-                    else float(config.target_entropy))
+  target_entropy = common.target_entropy(config.target_entropy, act_dim)
   actor_opt = optax.adam(config.actor_lr)
   critic_opt = optax.adam(config.critic_lr)
   value_opt = optax.adam(config.value_lr)
@@ -118,32 +105,21 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
 
   def init(key: jax.Array) -> TrainState:
     key, k_actor, k_critic, k_value = jax.random.split(key, 4)
-    obs = jnp.zeros((1, obs_dim), jnp.float32)
-    act = jnp.zeros((1, act_dim), jnp.float32)
-    actor_params = actor.init(k_actor, obs)
-    critic_params = networks.ensemble_init(critic, k_critic,
-                                           config.ensemble_size, obs, act)
+    obs, act = common.init_inputs(obs_dim, act_dim)
     value_params = networks.ensemble_init(value, k_value, config.mis_heads,
                                           obs)
-    log_alpha = jnp.asarray(jnp.log(config.init_alpha), jnp.float32)
     return TrainState(
-        actor_params=actor_params,
-        critic_params=critic_params,
-        # A copy: the state is donated and a buffer cannot be donated twice.
-        target_critic_params=jax.tree_util.tree_map(jnp.array, critic_params),
+        **common.init_actor_critic(actor, critic, config.ensemble_size,
+                                   k_actor, k_critic, obs, act, actor_opt,
+                                   critic_opt),
+        **common.init_temperature(config.init_alpha, alpha_opt),
         value_params=value_params,
-        log_alpha=log_alpha,
-        actor_opt_state=actor_opt.init(actor_params),
-        critic_opt_state=critic_opt.init(critic_params),
         value_opt_state=value_opt.init(value_params),
-        alpha_opt_state=alpha_opt.init(log_alpha),
         key=key,
         step=jnp.zeros((), jnp.int32),
     )
 
-  def policy_sample(actor_params, observations, key):
-    mean, log_std = actor.apply(actor_params, observations)
-    return networks.sample_tanh_gaussian(mean, log_std, key)
+  policy_sample = common.tanh_gaussian_sampler(actor)
 
   def value_loss_fn(value_params, batch, initial_observations):
     # One pass of the M heads over [s; s'; s0]: three batches, one matmul per
@@ -237,9 +213,6 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
                    **value_metrics, **actor_metrics)
     return new_state, metrics
 
-  def policy(actor_params, observations):
-    mean, _ = actor.apply(actor_params, observations)
-    return jnp.tanh(mean)
-
   return common.Algorithm(name=NAME, config=config, init=init, update=update,
-                          policy=policy, actor_params=lambda s: s.actor_params)
+                          policy=common.tanh_gaussian_mode(actor),
+                          actor_params=lambda s: s.actor_params)

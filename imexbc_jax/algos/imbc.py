@@ -59,27 +59,14 @@ class ImBCConfig:
 
   def validate(self) -> 'ImBCConfig':
     """Raises ValueError with one line for impossible combinations."""
-    if self.ensemble_size < 1:
-      raise ValueError(f'ensemble_size must be >= 1, got {self.ensemble_size}')
-    if not 1 <= self.topk <= self.ensemble_size:
-      raise ValueError(
-          f'topk={self.topk} must lie in [1, ensemble_size={self.ensemble_size}]'
-          ': topK averages the K smallest of the N critics')
-    if not 0.0 <= self.lambda_ <= 1.0:
-      raise ValueError(f'lambda_ must lie in [0, 1], got {self.lambda_}')
-    if not 0.0 <= self.gamma < 1.0:
-      raise ValueError(f'gamma must lie in [0, 1), got {self.gamma}')
-    if self.batch_size < 1:
-      raise ValueError(f'batch_size must be >= 1, got {self.batch_size}')
-    if not 0.0 < self.tau <= 1.0:
-      raise ValueError(f'tau must lie in (0, 1], got {self.tau}')
+    # In this order, so that a config with several errors reports the same
+    # one first as before.
+    common.validate_shared(self, 'ensemble_size', 'topk', 'lambda_', 'gamma',
+                           'batch_size', 'tau')
     if self.lipschitz not in ('gradient_penalty', 'weight_clip'):
       raise ValueError(f'lipschitz must be gradient_penalty or weight_clip, '
                        f'got {self.lipschitz!r}')
-    if self.init_alpha <= 0:
-      raise ValueError(f'init_alpha must be > 0, got {self.init_alpha}')
-    if not self.hidden_dims or min(self.hidden_dims) < 1:
-      raise ValueError(f'hidden_dims must be positive, got {self.hidden_dims}')
+    common.validate_shared(self, 'init_alpha', 'hidden_dims')
     return self
 
 
@@ -138,8 +125,7 @@ def make(config: ImBCConfig, obs_dim: int, act_dim: int) -> Algorithm:
   actor = networks.TanhGaussianActor(config.hidden_dims, act_dim)
   critic = networks.StateActionScalar(config.hidden_dims)
   disc = networks.StateActionScalar(config.hidden_dims)
-  target_entropy = (-float(act_dim) if config.target_entropy is None
-                    else float(config.target_entropy))
+  target_entropy = common.target_entropy(config.target_entropy, act_dim)
   actor_opt = optax.adam(config.actor_lr)
   critic_opt = optax.adam(config.critic_lr)
   # Adam with beta1=0.5, beta2=0.9 as recommended for WGAN critics.
@@ -151,31 +137,19 @@ def make(config: ImBCConfig, obs_dim: int, act_dim: int) -> Algorithm:
 
   def init(key: jax.Array) -> TrainState:
     key, k_actor, k_critic, k_disc = jax.random.split(key, 4)
-    obs = jnp.zeros((1, obs_dim), jnp.float32)
-    act = jnp.zeros((1, act_dim), jnp.float32)
-    actor_params = actor.init(k_actor, obs)
-    critic_params = networks.ensemble_init(critic, k_critic, n, obs, act)
+    obs, act = common.init_inputs(obs_dim, act_dim)
     disc_params = disc.init(k_disc, obs, act)
-    log_alpha = jnp.asarray(jnp.log(config.init_alpha), jnp.float32)
     return TrainState(
-        actor_params=actor_params,
-        critic_params=critic_params,
-        # A copy: the train state is donated, and one buffer cannot be
-        # donated twice.
-        target_critic_params=jax.tree_util.tree_map(jnp.array, critic_params),
+        **common.init_actor_critic(actor, critic, n, k_actor, k_critic, obs,
+                                   act, actor_opt, critic_opt),
+        **common.init_temperature(config.init_alpha, alpha_opt),
         disc_params=disc_params,
-        log_alpha=log_alpha,
-        actor_opt_state=actor_opt.init(actor_params),
-        critic_opt_state=critic_opt.init(critic_params),
         disc_opt_state=disc_opt.init(disc_params),
-        alpha_opt_state=alpha_opt.init(log_alpha),
         key=key,
         step=jnp.zeros((), jnp.int32),
     )
 
-  def policy_sample(actor_params, observations, key):
-    mean, log_std = actor.apply(actor_params, observations)
-    return networks.sample_tanh_gaussian(mean, log_std, key)
+  policy_sample = common.tanh_gaussian_sampler(actor)
 
   def q_values(critic_params, observations, actions):
     return networks.ensemble_apply(critic, critic_params, observations, actions)
@@ -252,9 +226,6 @@ def make(config: ImBCConfig, obs_dim: int, act_dim: int) -> Algorithm:
                    **disc_metrics, **actor_metrics)
     return new_state, metrics
 
-  def policy(actor_params, observations):
-    mean, _ = actor.apply(actor_params, observations)
-    return jnp.tanh(mean)
-
   return Algorithm(name=NAME, config=config, init=init, update=update,
-                   policy=policy, actor_params=lambda s: s.actor_params)
+                   policy=common.tanh_gaussian_mode(actor),
+                   actor_params=lambda s: s.actor_params)

@@ -72,19 +72,9 @@ class IQLConfig:
 
   def validate(self) -> 'IQLConfig':
     """Raises ValueError with one line for impossible combinations."""
-    if self.ensemble_size < 1:
-      raise ValueError(f'ensemble_size must be >= 1, got {self.ensemble_size}')
-    if not 0.0 <= self.gamma < 1.0:
-      raise ValueError(f'gamma must lie in [0, 1), got {self.gamma}')
-    if self.batch_size < 1:
-      raise ValueError(f'batch_size must be >= 1, got {self.batch_size}')
-    if not self.hidden_dims or min(self.hidden_dims) < 1:
-      raise ValueError(f'hidden_dims must be positive, got {self.hidden_dims}')
-    for name in ('actor_lr', 'critic_lr', 'value_lr'):
-      if getattr(self, name) <= 0:
-        raise ValueError(f'{name} must be > 0, got {getattr(self, name)}')
-    if not 0.0 < self.tau <= 1.0:
-      raise ValueError(f'tau must lie in (0, 1], got {self.tau}')
+    common.validate_shared(self, 'ensemble_size', 'gamma', 'batch_size',
+                           'hidden_dims', 'actor_lr', 'critic_lr', 'value_lr',
+                           'tau')
     if not 0.0 < self.expectile < 1.0:
       raise ValueError(f'expectile must lie in (0, 1), got {self.expectile}')
     if self.awr_temperature < 0:
@@ -156,20 +146,13 @@ def make(config: IQLConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
 
   def init(key: jax.Array) -> TrainState:
     key, k_actor, k_critic, k_value = jax.random.split(key, 4)
-    obs = jnp.zeros((1, obs_dim), jnp.float32)
-    act = jnp.zeros((1, act_dim), jnp.float32)
-    actor_params = actor.init(k_actor, obs)
-    critic_params = networks.ensemble_init(critic, k_critic,
-                                           config.ensemble_size, obs, act)
+    obs, act = common.init_inputs(obs_dim, act_dim)
     value_params = value.init(k_value, obs)
     return TrainState(
-        actor_params=actor_params,
-        critic_params=critic_params,
-        # A copy: the state is donated and a buffer cannot be donated twice.
-        target_critic_params=jax.tree_util.tree_map(jnp.array, critic_params),
+        **common.init_actor_critic(actor, critic, config.ensemble_size,
+                                   k_actor, k_critic, obs, act, actor_opt,
+                                   critic_opt),
         value_params=value_params,
-        actor_opt_state=actor_opt.init(actor_params),
-        critic_opt_state=critic_opt.init(critic_params),
         value_opt_state=value_opt.init(value_params),
         key=key,
         step=jnp.zeros((), jnp.int32),
@@ -253,9 +236,6 @@ def make(config: IQLConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
                    **value_metrics, **critic_metrics, **actor_metrics)
     return new_state, metrics
 
-  def policy(actor_params, observations):
-    mean, _ = actor.apply(actor_params, observations)
-    return jnp.tanh(mean)
-
   return common.Algorithm(name=NAME, config=config, init=init, update=update,
-                          policy=policy, actor_params=lambda s: s.actor_params)
+                          policy=common.tanh_gaussian_mode(actor),
+                          actor_params=lambda s: s.actor_params)

@@ -71,19 +71,8 @@ class TD3BCConfig:
 
   def validate(self) -> 'TD3BCConfig':
     """Raises ValueError with one line for impossible combinations."""
-    if self.ensemble_size < 1:
-      raise ValueError(f'ensemble_size must be >= 1, got {self.ensemble_size}')
-    if not 0.0 <= self.gamma < 1.0:
-      raise ValueError(f'gamma must lie in [0, 1), got {self.gamma}')
-    if self.batch_size < 1:
-      raise ValueError(f'batch_size must be >= 1, got {self.batch_size}')
-    if not self.hidden_dims or min(self.hidden_dims) < 1:
-      raise ValueError(f'hidden_dims must be positive, got {self.hidden_dims}')
-    for name in ('actor_lr', 'critic_lr'):
-      if getattr(self, name) <= 0:
-        raise ValueError(f'{name} must be > 0, got {getattr(self, name)}')
-    if not 0.0 < self.tau <= 1.0:
-      raise ValueError(f'tau must lie in (0, 1], got {self.tau}')
+    common.validate_shared(self, 'ensemble_size', 'gamma', 'batch_size',
+                           'hidden_dims', 'actor_lr', 'critic_lr', 'tau')
     if self.bc_alpha < 0:
       raise ValueError(f'bc_alpha must be >= 0, got {self.bc_alpha}')
     if self.policy_noise < 0:
@@ -165,19 +154,15 @@ def make(config: TD3BCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
 
   def init(key: jax.Array) -> TrainState:
     key, k_actor, k_critic = jax.random.split(key, 3)
-    obs = jnp.zeros((1, obs_dim), jnp.float32)
-    act = jnp.zeros((1, act_dim), jnp.float32)
-    actor_params = actor.init(k_actor, obs)
-    critic_params = networks.ensemble_init(critic, k_critic,
-                                           config.ensemble_size, obs, act)
-    # Copies: the state is donated and a buffer cannot be donated twice.
+    obs, act = common.init_inputs(obs_dim, act_dim)
+    fields = common.init_actor_critic(actor, critic, config.ensemble_size,
+                                      k_actor, k_critic, obs, act, actor_opt,
+                                      critic_opt)
     return TrainState(
-        actor_params=actor_params,
-        target_actor_params=jax.tree_util.tree_map(jnp.array, actor_params),
-        critic_params=critic_params,
-        target_critic_params=jax.tree_util.tree_map(jnp.array, critic_params),
-        actor_opt_state=actor_opt.init(actor_params),
-        critic_opt_state=critic_opt.init(critic_params),
+        **fields,
+        # A copy, as for the target critics: the state is donated.
+        target_actor_params=jax.tree_util.tree_map(jnp.array,
+                                                   fields['actor_params']),
         key=key,
         step=jnp.zeros((), jnp.int32),
     )
