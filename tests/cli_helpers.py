@@ -21,10 +21,28 @@ def write_d4rl_file(path, n=300, obs_dim=11, act_dim=3, seed=0):
     f['timeouts'] = np.zeros(n, bool)
 
 
+# Tiny training runs in subprocesses spend most of their time in XLA's CPU
+# backend optimiser: at level 0 a tiny CLI run takes 35 s instead of 72 s.
+# Runs compared bit for bit are all compiled this way, so no assertion
+# changes; rollouts get slower (MJX hopper ~25x), so the evaluator and data
+# tests, which step long episodes, keep the default.
+FAST_COMPILE_XLA_FLAG = '--xla_backend_optimization_level=0'
+
+
+def subprocess_env(cwd=None, env_extra=None):
+  """CPU-only environment for a CLI subprocess that compiles fast; XLA_FLAGS
+  in env_extra (e.g. a forced device count) are kept alongside."""
+  env = dict(os.environ, JAX_PLATFORMS='cpu')
+  if cwd is not None:
+    env['IMEXBC_DATA'] = str(cwd / 'data')
+  env.update(env_extra or {})
+  env['XLA_FLAGS'] = f"{env.get('XLA_FLAGS', '')} {FAST_COMPILE_XLA_FLAG}".strip()
+  return env
+
+
 def run_module(module, args, cwd, env_extra=None, timeout=600):
   """``python -m module args`` on the CPU with a private dataset cache."""
-  env = dict(os.environ, IMEXBC_DATA=str(cwd / 'data'), JAX_PLATFORMS='cpu')
-  env.update(env_extra or {})
+  env = subprocess_env(cwd, env_extra)
   return subprocess.run([sys.executable, '-m', module, *args], cwd=cwd,
                         env=env, capture_output=True, text=True,
                         timeout=timeout)

@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+from cli_helpers import subprocess_env
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -17,7 +19,7 @@ def test_bench_tiny_table_and_json(tmp_path):
        '--dataset_size=2000', '--chunk_steps=10', '--chunks=2',
        '--eval_tasks=maze2d-umaze', '--eval_episodes=8',
        '--eval_max_steps=20', '--eval_repeats=2', f'--out={out}'],
-      capture_output=True, text=True, timeout=300, check=False)
+      env=subprocess_env(), capture_output=True, text=True, timeout=300, check=False)
   assert proc.returncode == 0, proc.stderr[-2000:]
   assert ('config | seeds | devices | precision | unroll | upd/s/seed | '
           'seed-upd/s' in proc.stdout)

@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from cli_helpers import write_d4rl_file
+from cli_helpers import subprocess_env, write_d4rl_file
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(REPO, 'experiments', 'compare.py')
@@ -19,8 +19,7 @@ ABLATIONS = os.path.join(REPO, 'experiments', 'ablations')
 
 
 def _compare(args, cwd, env_extra=None):
-  env = dict(os.environ, IMEXBC_DATA=str(cwd / 'data'), JAX_PLATFORMS='cpu',
-             **(env_extra or {}))
+  env = subprocess_env(cwd, env_extra)
   return subprocess.run([sys.executable, SCRIPT, *args], cwd=cwd, env=env,
                         capture_output=True, text=True, timeout=600)
 
