@@ -25,7 +25,10 @@ PRESETS = {
     'quickstart': dict(
         dataset='hopper-random-mjx-v0', seeds=2, steps=10_000,
         chunk_steps=500, eval_every=2_500, eval_episodes=100,
-        ensemble_size=5, topk=2, hidden_dims=(64, 64), batch_size=256),
+        ensemble_size=5, topk=2, hidden_dims=(64, 64), batch_size=256,
+        # 4 updates per loop iteration: 96 -> 118 updates/s per seed on the
+        # 2-core CPU (experiments/bench.py, BUILD_NOTES).
+        unroll=4),
     'paper': dict(
         seeds=10, steps=2_000_000, chunk_steps=1_000, eval_every=10_000,
         eval_episodes=1_000, ensemble_size=10, topk=3, lambda_=0.5,
@@ -33,7 +36,8 @@ PRESETS = {
 }
 # Values used when neither the user nor a preset sets a run flag.
 RUN_DEFAULTS = dict(dataset='hopper-random-mjx-v0', seeds=1, steps=100_000,
-                    chunk_steps=1_000, eval_every=10_000, eval_episodes=100)
+                    chunk_steps=1_000, eval_every=10_000, eval_episodes=100,
+                    unroll=1)
 # Flags that map one-to-one onto fields of the algorithm's config.
 ALGO_FLAGS = ('ensemble_size', 'topk', 'lambda_', 'gamma', 'batch_size',
               'hidden_dims', 'actor_lr', 'critic_lr', 'disc_lr', 'alpha_lr',
@@ -81,6 +85,9 @@ _SEEDS = flags.DEFINE_integer('seeds', None, 'Seeds trained at once (vmap).')
 _STEPS = flags.DEFINE_integer('steps', None, 'Gradient steps per seed.')
 _CHUNK = flags.DEFINE_integer('chunk_steps', None,
                               'Updates per jitted lax.scan chunk.')
+_UNROLL = flags.DEFINE_integer(
+    'unroll', None, 'Updates per iteration of the chunk\'s lax.scan loop: a '
+    'larger program, sometimes faster (CPU); results change at float rounding.')
 _EVAL_EVERY = flags.DEFINE_integer('eval_every', None,
                                    'Evaluate every this many steps.')
 _EVAL_EPISODES = flags.DEFINE_integer('eval_episodes', None,
@@ -221,7 +228,8 @@ def build_configs():
     raise UserError(str(e)) from None
 
   run_values = {}
-  for name in ('seeds', 'steps', 'chunk_steps', 'eval_every', 'eval_episodes'):
+  for name in ('seeds', 'steps', 'chunk_steps', 'eval_every', 'eval_episodes',
+               'unroll'):
     value = _resolve(name)
     run_values[name] = RUN_DEFAULTS[name] if value is None else value
   # A run shorter than one evaluation period still ends with an evaluation.
@@ -252,8 +260,10 @@ def build_configs():
 # continued with other values of these.
 # The device count is one of them: seeds never interact, so splitting them
 # differently changes results only at floating-point rounding (none on CPU).
+# So does the scan's unroll, which also keeps older workdirs resumable.
 _RESUMABLE_RUN_FIELDS = ('steps', 'workdir', 'checkpoint_every',
-                         'keep_checkpoints', 'time_limit_seconds', 'devices')
+                         'keep_checkpoints', 'time_limit_seconds', 'devices',
+                         'unroll')
 
 
 def _check_workdir(workdir: str) -> None:

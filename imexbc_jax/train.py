@@ -48,6 +48,8 @@ class RunConfig:
   time_limit_seconds: Optional[float] = None
   # Local devices the seed axis is split over (seeds % devices == 0).
   devices: int = 1
+  # Updates per iteration of the chunk's lax.scan (make_train_chunk).
+  unroll: int = 1
 
   def validate(self) -> 'RunConfig':
     """Raises ValueError (one line, with the fix) for impossible settings."""
@@ -58,6 +60,8 @@ class RunConfig:
                        f'{self.steps} and {self.chunk_steps}')
     if self.eval_every < 1:
       raise ValueError(f'--eval_every must be >= 1, got {self.eval_every}')
+    if self.unroll < 1:
+      raise ValueError(f'--unroll must be >= 1, got {self.unroll}')
     # Equal chunk lengths keep one compiled program for the whole run.
     for name, value in (('steps', self.steps), ('eval_every', self.eval_every)):
       if value % self.chunk_steps:
@@ -371,7 +375,7 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
   keys = seed_keys(run.seed, run.seeds)
   states = init_states(algorithm, keys, run.devices)
   train_chunk = make_train_chunk(algorithm.update, run.chunk_steps,
-                                 num_devices=run.devices)
+                                 unroll=run.unroll, num_devices=run.devices)
   _, replicated = seed_shardings(run.devices)
   if replicated is not None:
     dataset = jax.device_put(dataset, replicated)

@@ -91,6 +91,7 @@ BAD_INPUTS = [
     (['--dataset={tmp}/used'], 'no such file'),
     (['--time_limit_seconds=-1'], 'time_limit'),
     (['--keep_checkpoints=0'], 'keep_checkpoints'),
+    (['--unroll=0'], '--unroll must be >= 1'),
 ]
 
 
@@ -136,7 +137,8 @@ def test_tiny_run_end_to_end(tmp_path):
       f'--dataset={data}', '--env=maze2d-umaze', '--seeds=2', '--steps=40',
       '--chunk_steps=20',
       '--eval_every=20', '--eval_episodes=3', '--ensemble_size=2', '--topk=1',
-      '--hidden_dims=16,16', '--batch_size=32', '--matmul_precision=float32']))
+      '--hidden_dims=16,16', '--batch_size=32', '--matmul_precision=float32',
+      '--unroll=2']))
   result = _run([f'--flagfile={flagfile}', f'--workdir={workdir}'], tmp_path)
   assert result.returncode == 0, result.stderr[-3000:]
   summary = json.loads((workdir / 'summary.json').read_text())
@@ -145,6 +147,8 @@ def test_tiny_run_end_to_end(tmp_path):
     assert key in summary
   assert summary['seeds'] == 2 and summary['steps'] == 40
   assert summary['matmul_precision'] == 'float32'
+  config = json.loads((workdir / 'config.json').read_text())
+  assert config['run']['unroll'] == 2
   assert len(summary['per_seed_returns']) == 2
   assert summary['score_source'] == 'd4rl'  # not a file of our generator
   np.testing.assert_allclose(
