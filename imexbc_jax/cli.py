@@ -25,10 +25,7 @@ PRESETS = {
     'quickstart': dict(
         dataset='hopper-random-mjx-v0', seeds=2, steps=10_000,
         chunk_steps=500, eval_every=2_500, eval_episodes=100,
-        ensemble_size=5, topk=2, hidden_dims=(64, 64), batch_size=256,
-        # 4 updates per loop iteration: 96 -> 118 updates/s per seed on the
-        # 2-core CPU (experiments/bench.py, BUILD_NOTES).
-        unroll=4),
+        ensemble_size=5, topk=2, hidden_dims=(64, 64), batch_size=256),
     'paper': dict(
         seeds=10, steps=2_000_000, chunk_steps=1_000, eval_every=10_000,
         eval_episodes=1_000, ensemble_size=10, topk=3, lambda_=0.5,
