@@ -83,8 +83,9 @@ _STEPS = flags.DEFINE_integer('steps', None, 'Gradient steps per seed.')
 _CHUNK = flags.DEFINE_integer('chunk_steps', None,
                               'Updates per jitted lax.scan chunk.')
 _UNROLL = flags.DEFINE_integer(
-    'unroll', None, 'Updates per iteration of the chunk\'s lax.scan loop: a '
-    'larger program, sometimes faster (CPU); results change at float rounding.')
+    'unroll', None, 'Updates per iteration of the chunk\'s lax.scan loop (a '
+    'larger program; no reliable speed-up measured on CPU or GPU); results '
+    'change at float rounding. Default 1.')
 _EVAL_EVERY = flags.DEFINE_integer('eval_every', None,
                                    'Evaluate every this many steps.')
 _EVAL_EPISODES = flags.DEFINE_integer('eval_episodes', None,
