@@ -258,7 +258,8 @@ def build_configs():
 # continued with other values of these.
 # The device count is one of them: seeds never interact, so splitting them
 # differently changes results only at floating-point rounding (none on CPU).
-# So does the scan's unroll, which also keeps older workdirs resumable.
+# The scan's unroll also changes results only at rounding (on the CPU too);
+# keeping it out of the identity also keeps older workdirs resumable.
 _RESUMABLE_RUN_FIELDS = ('steps', 'workdir', 'checkpoint_every',
                          'keep_checkpoints', 'time_limit_seconds', 'devices',
                          'unroll')
