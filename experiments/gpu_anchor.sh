@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 5's same-card comparison in one device call: our SAC-N, EDAC and ImBC
+# Issue 5's same-card comparison in one device call: our SAC-N and EDAC
 # (bench.py) and unifloral's SAC-N and EDAC (anchor_unifloral.py) at 1 and 10
 # seeds, hopper sizes. No simulator is needed, so carry only .whl/anchor
 # (distrax, tfp-nightly and their dependencies, pip-downloaded for cp312) and
@@ -12,11 +12,13 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 quiet() { grep -v '^[IW][0-9]'; }
 python3 experiments/bench.py --task=hopper --chunk_steps=1000 --chunks=3 \
-  --seeds=1,10 --config=sac_n --config=edac --config=imbc \
+  --seeds=1,10 --config=sac_n --config=edac \
   --out="$OUT/anchor_ours.json" 2>&1 | quiet | tee "$OUT/anchor_ours.txt"
 python3 experiments/anchor_unifloral.py --repo=.anchor/unifloral \
   --algos=sac_n,edac --seeds=1,10 --chunk_steps=1000 --chunks=3 \
   --out="$OUT/anchor_unifloral.json" 2>&1 | quiet | tee "$OUT/anchor_unifloral.txt"
+# ANCHOR_EXTRA=1 adds ImBC and ExBC M=20 rows (about 2 min more).
+[[ "${ANCHOR_EXTRA:-0}" == 1 ]] || exit 0
 python3 experiments/bench.py --task=hopper --chunk_steps=1000 --chunks=3 \
-  --seeds=10 --config=exbc:mis_heads=20 --out="$OUT/bench_exbc_m20.json" \
-  2>&1 | quiet | tail -4 | tee "$OUT/bench_exbc_m20.txt"
+  --seeds=1,10 --config=imbc --config=exbc:mis_heads=20 --out="$OUT/anchor_extra.json" \
+  2>&1 | quiet | tee "$OUT/anchor_extra.txt"

@@ -103,10 +103,19 @@ class Checkpointer:
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype,
                                        sharding=getattr(x, 'sharding', None)),
         like_states)
-    with _quiet():
-      restored = self._manager.restore(step, args=ocp.args.Composite(
-          state=ocp.args.StandardRestore(abstract),
-          meta=ocp.args.JsonRestore()))
+    try:
+      with _quiet():
+        restored = self._manager.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract),
+            meta=ocp.args.JsonRestore()))
+    except ValueError as e:
+      if 'tree structures do not match' not in str(e):
+        raise
+      # orbax's message lists every array; one line says what it means.
+      raise ValueError(
+          f'the checkpoint at step {step} in {self.directory} holds a train '
+          f'state of another layout than this version builds (it was written '
+          f'by another imexbc_jax version or for another config)') from None
     return restored['state'], restored['meta']
 
   def close(self) -> None:

@@ -330,10 +330,14 @@ def run_identity(algo_name, algo_config, run, dataset_name, fingerprint,
   """What makes two invocations the same run (JSON-able)."""
   run_fields = {k: v for k, v in dataclasses.asdict(run).items()
                 if k not in _RESUMABLE_RUN_FIELDS}
+  from imexbc_jax.algos import common  # pylint: disable=g-import-not-at-top
+  # state_format: a workdir of an older layout is refused in one line, not
+  # by a failed restore.
   return dict(algo=algo_name, algo_config=dataclasses.asdict(algo_config),
               run=run_fields, dataset=dataset_name,
               dataset_fingerprint=fingerprint, task=task,
-              matmul_precision=_MATMUL_PRECISION.value)
+              matmul_precision=_MATMUL_PRECISION.value,
+              state_format=common.STATE_FORMAT)
 
 
 def _first_difference(old, new, prefix=''):
@@ -373,6 +377,12 @@ def _prepare_workdir(run, identity: dict) -> bool:
   difference = _first_difference(previous, json.loads(json.dumps(identity)))
   if difference:
     name, old, new = difference
+    if name == 'state_format':
+      raise UserError(f'--workdir={workdir} holds a run of an older '
+                      f'imexbc_jax whose checkpoints have another train-state '
+                      f'layout (format {old}, now {new}); continue it with '
+                      f'that version, or choose a new --workdir or pass '
+                      f'--overwrite')
     raise UserError(f'--workdir={workdir} holds another run: {name} was {old} '
                     f'there and is {new} now; choose a new --workdir, restore '
                     f'the old setting, or pass --overwrite')

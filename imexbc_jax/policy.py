@@ -81,7 +81,11 @@ def load_run(workdir: str, step: Optional[int] = None) -> LoadedRun:
     seeds = identity['run']['seeds']
     like = jax.eval_shape(jax.vmap(algorithm.init),
                           train.seed_keys(identity['run']['seed'], seeds))
-    states, _ = checkpointer.restore(step, like)
+    try:
+      states, _ = checkpointer.restore(step, like)
+    except ValueError as e:
+      raise RunError(f'{e}; evaluate it with the version that trained it, or '
+                     f'train again') from None
   finally:
     checkpointer.close()
   return LoadedRun(config=config, algorithm=algorithm, step=step,

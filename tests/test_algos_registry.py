@@ -79,3 +79,46 @@ def test_algorithm_fits_the_shared_loop(name):
   assert np.all(np.abs(np.asarray(actions)) <= 1.0)
   np.testing.assert_array_equal(
       np.asarray(actions), np.asarray(act(algorithm.actor_params(states), obs)))
+
+
+def test_every_algorithm_uses_the_raveled_adam():
+  # One Adam state per optimiser, over one vector: count, mu, nu.
+  from imexbc_jax.algos import common  # pylint: disable=g-import-not-at-top
+  for name in NAMES:
+    module = algos.get(name)
+    algorithm = module.make(_small(module), OBS, ACT)
+    state = jax.eval_shape(algorithm.init, jax.random.key(0))
+    opt_states = [getattr(state, f) for f in state.__dataclass_fields__
+                  if f.endswith('opt_state')]
+    assert opt_states, name
+    for opt_state in opt_states:
+      mu = opt_state[0].mu
+      assert isinstance(mu, jax.ShapeDtypeStruct) and mu.ndim == 1, name
+  assert common.STATE_FORMAT == 2
+
+
+def test_raveled_adam_matches_per_array_adam():
+  import optax  # pylint: disable=g-import-not-at-top
+  from imexbc_jax.algos import common  # pylint: disable=g-import-not-at-top
+  rng = np.random.default_rng(3)
+  params = {'w': jnp.asarray(rng.normal(size=(4, 3)), jnp.float32),
+            'b': jnp.asarray(rng.normal(size=3), jnp.float32),
+            'log_alpha': jnp.asarray(0.2, jnp.float32)}
+  reference, raveled = optax.adam(1e-2, b1=0.5), common.adam(1e-2, b1=0.5)
+  ref_params, ref_state = params, reference.init(params)
+  new_params, new_state = params, raveled.init(params)
+  for _ in range(5):
+    grads = jax.tree.map(
+        lambda x: jnp.asarray(rng.normal(size=x.shape), jnp.float32), params)
+    updates, ref_state = reference.update(grads, ref_state, ref_params)
+    ref_params = optax.apply_updates(ref_params, updates)
+    updates, new_state = raveled.update(grads, new_state, new_params)
+    new_params = optax.apply_updates(new_params, updates)
+    # Elementwise maths; only the vectorisation, hence the rounding, differs.
+    for key in params:
+      np.testing.assert_allclose(new_params[key], ref_params[key], rtol=1e-6,
+                                 atol=1e-7)
+    assert not np.allclose(new_params['w'], params['w'])
+  np.testing.assert_allclose(
+      new_state[0].nu, jnp.concatenate([ref_state[0].nu[k].ravel()
+                                        for k in sorted(params)]), rtol=1e-6)

@@ -138,6 +138,19 @@ def test_resume_refuses_another_config_or_dataset(tmp_path, data_file,
   # Nothing in the workdir was touched.
   assert {p.name: p.stat().st_mtime_ns for p in workdir.iterdir()} == before
 
+  # A workdir of a version before STATE_FORMAT (per-array Adam states).
+  import json  # pylint: disable=g-import-not-at-top
+  import shutil  # pylint: disable=g-import-not-at-top
+  older = tmp_path / 'older'
+  shutil.copytree(workdir, older)
+  config = json.loads((older / 'config.json').read_text())
+  del config['identity']['state_format']
+  (older / 'config.json').write_text(json.dumps(config))
+  refused = _run([f'--dataset={data_file}', '--env=maze2d-umaze', *TINY,
+                  f'--workdir={older}', '--steps=60'], cwd)
+  assert refused.returncode == 2
+  assert 'older imexbc_jax' in _error_line(refused)
+
 
 def _eval(args, cwd):
   return cli_helpers.run_module('imexbc_jax.eval_cli', args, cwd)
@@ -225,3 +238,23 @@ def test_full_disk_is_refused_before_training(tmp_path, monkeypatch):
   monkeypatch.setattr(shutil, 'disk_usage',
                       lambda _: usage(need * 10, 0, need))
   cli._check_disk_space(run, algorithm)  # pylint: disable=protected-access
+
+
+def test_restore_of_another_state_layout_is_one_clear_error(tmp_path):
+  # A checkpoint of per-array Adam states (STATE_FORMAT 1) against today's
+  # raveled ones: one ValueError line, not orbax's tree listing.
+  import optax  # pylint: disable=g-import-not-at-top
+  from imexbc_jax.algos import common  # pylint: disable=g-import-not-at-top
+  params = {'w': np.ones((3, 2), np.float32), 'b': np.zeros(2, np.float32)}
+  ckpt = checkpoint.Checkpointer(str(tmp_path))
+  ckpt.save(7, {'params': params, 'opt': optax.adam(1e-3).init(params)},
+            {'step': 7})
+  ckpt.close()
+  ckpt = checkpoint.Checkpointer(str(tmp_path))
+  like = {'params': params, 'opt': common.adam(1e-3).init(params)}
+  with pytest.raises(ValueError) as error:
+    ckpt.restore(7, like)
+  ckpt.close()
+  message = str(error.value)
+  assert 'step 7' in message and 'another layout' in message
+  assert '\n' not in message

@@ -7,7 +7,6 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 from imexbc_jax import networks
@@ -125,7 +124,9 @@ def reference(state, data):
   critic = networks.StateActionScalar(config.hidden_dims)
   value = networks.StateScalar(config.hidden_dims)
   actor = networks.TanhGaussianActor(config.hidden_dims, ACT)
-  adam = optax.adam(3e-4)
+  # common.adam: the raveled Adam every algorithm uses (tested against
+  # optax.adam in test_algos_registry).
+  adam = common.adam(3e-4)
   batch = common.sample_batch(data, jax.random.split(state.key)[1], 64)
   s, a, s2 = batch.observations, batch.actions, batch.next_observations
   q_min = networks.ensemble_apply(critic, state.target_critic_params, s,

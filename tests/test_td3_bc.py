@@ -7,7 +7,6 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 from imexbc_jax import networks
@@ -148,7 +147,9 @@ def reference(state, data):
   tau = SMALL.tau
   actor = networks.MLP(SMALL.hidden_dims, ACT)
   critic = networks.StateActionScalar(SMALL.hidden_dims)
-  adam = optax.adam(3e-4)
+  # common.adam: the raveled Adam every algorithm uses (tested against
+  # optax.adam in test_algos_registry).
+  adam = common.adam(3e-4)
   _, k_batch, k_noise = jax.random.split(state.key, 3)
   batch = common.sample_batch(data, k_batch, 64)
   s, a, s2 = batch.observations, batch.actions, batch.next_observations

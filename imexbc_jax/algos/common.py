@@ -154,6 +154,26 @@ def sample_batch(dataset: Dataset, key: jax.Array, batch_size: int) -> Transitio
                     dones=dataset.dones[idx])
 
 
+def adam(learning_rate: float, **kwargs) -> optax.GradientTransformation:
+  """``optax.adam`` applied to the parameters raveled into one vector.
+
+  Adam is elementwise, so this is per-array Adam's arithmetic; only the
+  vectorisation differs, which moves a few results by one float32 rounding
+  step (tested). One vector takes a few fused kernels per step instead of a
+  few per parameter array, which counts for the small arrays of these
+  networks: the quickstart ImBC gained 4-31% updates/s in 5 paired runs on
+  the 2-core CPU (BUILD_NOTES). The optimiser state is laid out
+  differently, hence ``STATE_FORMAT``.
+  """
+  return optax.flatten(optax.adam(learning_rate, **kwargs))
+
+
+# Version of the train-state layout in checkpoints, part of a run's identity:
+# 2 = Adam states over raveled parameters (``adam``); 1 (unrecorded) = per
+# array. A checkpoint of another layout cannot be restored.
+STATE_FORMAT = 2
+
+
 def optimizer_step(optimizer: optax.GradientTransformation, grads, opt_state,
                    params):
   """One optax step: returns (new params, new optimiser state)."""

@@ -222,9 +222,9 @@ def make(config: CQLConfig, obs_dim: int, act_dim: int) -> Algorithm:
   actor = networks.TanhGaussianActor(config.hidden_dims, act_dim)
   critic = networks.StateActionScalar(config.hidden_dims)
   target_entropy = common.target_entropy(config.target_entropy, act_dim)
-  actor_opt = optax.adam(config.actor_lr)
-  critic_opt = optax.adam(config.critic_lr)
-  alpha_opt = optax.adam(config.alpha_lr)
+  actor_opt = common.adam(config.actor_lr)
+  critic_opt = common.adam(config.critic_lr)
+  alpha_opt = common.adam(config.alpha_lr)
   n_members, n_act = config.ensemble_size, config.cql_n_actions
   # Uniform density on [-1, 1]^|A| is 2^-|A|.
   uniform_log_density = -act_dim * math.log(2.0)

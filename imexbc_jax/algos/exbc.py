@@ -97,10 +97,10 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
   critic = networks.StateActionScalar(config.hidden_dims)
   value = networks.StateScalar(config.hidden_dims)
   target_entropy = common.target_entropy(config.target_entropy, act_dim)
-  actor_opt = optax.adam(config.actor_lr)
-  critic_opt = optax.adam(config.critic_lr)
-  value_opt = optax.adam(config.value_lr)
-  alpha_opt = optax.adam(config.alpha_lr)
+  actor_opt = common.adam(config.actor_lr)
+  critic_opt = common.adam(config.critic_lr)
+  value_opt = common.adam(config.value_lr)
+  alpha_opt = common.adam(config.alpha_lr)
   k = config.topk
 
   def init(key: jax.Array) -> TrainState:

@@ -126,11 +126,11 @@ def make(config: ImBCConfig, obs_dim: int, act_dim: int) -> Algorithm:
   critic = networks.StateActionScalar(config.hidden_dims)
   disc = networks.StateActionScalar(config.hidden_dims)
   target_entropy = common.target_entropy(config.target_entropy, act_dim)
-  actor_opt = optax.adam(config.actor_lr)
-  critic_opt = optax.adam(config.critic_lr)
+  actor_opt = common.adam(config.actor_lr)
+  critic_opt = common.adam(config.critic_lr)
   # Adam with beta1=0.5, beta2=0.9 as recommended for WGAN critics.
-  disc_opt = optax.adam(config.disc_lr, b1=0.5, b2=0.9)
-  alpha_opt = optax.adam(config.alpha_lr)
+  disc_opt = common.adam(config.disc_lr, b1=0.5, b2=0.9)
+  alpha_opt = common.adam(config.alpha_lr)
   n, k = config.ensemble_size, config.topk
   gp_weight = (config.disc_gp_weight if config.lipschitz == 'gradient_penalty'
                else 0.0)

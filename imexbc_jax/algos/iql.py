@@ -140,9 +140,9 @@ def make(config: IQLConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
   actor = networks.TanhGaussianActor(config.hidden_dims, act_dim)
   critic = networks.StateActionScalar(config.hidden_dims)
   value = networks.StateScalar(config.hidden_dims)
-  actor_opt = optax.adam(config.actor_lr)
-  critic_opt = optax.adam(config.critic_lr)
-  value_opt = optax.adam(config.value_lr)
+  actor_opt = common.adam(config.actor_lr)
+  critic_opt = common.adam(config.critic_lr)
+  value_opt = common.adam(config.value_lr)
 
   def init(key: jax.Array) -> TrainState:
     key, k_actor, k_critic, k_value = jax.random.split(key, 4)

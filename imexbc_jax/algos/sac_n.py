@@ -129,9 +129,9 @@ def _make(config: SACNConfig, obs_dim: int, act_dim: int, name: str,
   actor = networks.TanhGaussianActor(config.hidden_dims, act_dim)
   critic = networks.StateActionScalar(config.hidden_dims)
   target_entropy = common.target_entropy(config.target_entropy, act_dim)
-  actor_opt = optax.adam(config.actor_lr)
-  critic_opt = optax.adam(config.critic_lr)
-  alpha_opt = optax.adam(config.alpha_lr)
+  actor_opt = common.adam(config.actor_lr)
+  critic_opt = common.adam(config.critic_lr)
+  alpha_opt = common.adam(config.alpha_lr)
   n = config.ensemble_size
   use_diversity = diversity_fn is not None and eta != 0.0
 

@@ -146,8 +146,8 @@ def make(config: TD3BCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
   config.validate()
   actor = networks.MLP(config.hidden_dims, act_dim)
   critic = networks.StateActionScalar(config.hidden_dims)
-  actor_opt = optax.adam(config.actor_lr)
-  critic_opt = optax.adam(config.critic_lr)
+  actor_opt = common.adam(config.actor_lr)
+  critic_opt = common.adam(config.critic_lr)
 
   def pi(actor_params, observations):
     return jnp.tanh(actor.apply(actor_params, observations))
