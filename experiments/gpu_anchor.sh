@@ -4,7 +4,14 @@
 # seeds, hopper sizes. No simulator is needed, so carry only .whl/anchor
 # (distrax, tfp-nightly and their dependencies, pip-downloaded for cp312) and
 # .anchor/unifloral/algorithms/{sac_n,edac}.py, their files at commit f2dc127,
-# unchanged.
+# unchanged. To fill them (the repository comes with the tool library's fetch):
+#   pip download --no-deps --only-binary=:all: --python-version 3.12 \
+#     --implementation cp --platform manylinux_2_28_x86_64 \
+#     --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
+#     -d .whl/anchor distrax==0.1.9 tfp-nightly decorator cloudpickle gast \
+#     dm-tree six attrs wrapt
+#   for f in sac_n edac; do git -C UNIFLORAL show \
+#     f2dc127:algorithms/$f.py > .anchor/unifloral/algorithms/$f.py; done
 set -uo pipefail
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir \
   --upgrade --target /tmp/site .whl/anchor/*.whl || exit 1
