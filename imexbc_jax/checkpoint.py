@@ -63,6 +63,10 @@ def _quiet():
     logging.set_verbosity(verbosity)
 
 
+class LayoutMismatch(ValueError):
+  """A checkpoint's arrays do not fit the train state this code builds."""
+
+
 class Checkpointer:
   """Saves and restores (states, meta) under ``workdir/checkpoints``."""
 
@@ -112,7 +116,7 @@ class Checkpointer:
       if 'tree structures do not match' not in str(e):
         raise
       # orbax's message lists every array; one line says what it means.
-      raise ValueError(
+      raise LayoutMismatch(
           f'the checkpoint at step {step} in {self.directory} holds a train '
           f'state of another layout than this version builds (it was written '
           f'by another imexbc_jax version or for another config)') from None

@@ -380,8 +380,8 @@ def _prepare_workdir(run, identity: dict) -> bool:
     if name == 'state_format':
       raise UserError(f'--workdir={workdir} holds a run of an older '
                       f'imexbc_jax whose checkpoints have another train-state '
-                      f'layout (format {old}, now {new}); continue it with '
-                      f'that version, or choose a new --workdir or pass '
+                      f'layout (format {old or 1}, now {new}); continue it '
+                      f'with that version, or choose a new --workdir or pass '
                       f'--overwrite')
     raise UserError(f'--workdir={workdir} holds another run: {name} was {old} '
                     f'there and is {new} now; choose a new --workdir, restore '

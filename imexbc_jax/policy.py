@@ -83,7 +83,7 @@ def load_run(workdir: str, step: Optional[int] = None) -> LoadedRun:
                           train.seed_keys(identity['run']['seed'], seeds))
     try:
       states, _ = checkpointer.restore(step, like)
-    except ValueError as e:
+    except checkpoint_lib.LayoutMismatch as e:
       raise RunError(f'{e}; evaluate it with the version that trained it, or '
                      f'train again') from None
   finally:

@@ -242,7 +242,7 @@ def test_full_disk_is_refused_before_training(tmp_path, monkeypatch):
 
 def test_restore_of_another_state_layout_is_one_clear_error(tmp_path):
   # A checkpoint of per-array Adam states (STATE_FORMAT 1) against today's
-  # raveled ones: one ValueError line, not orbax's tree listing.
+  # raveled ones: one line, not orbax's tree listing.
   import optax  # pylint: disable=g-import-not-at-top
   from imexbc_jax.algos import common  # pylint: disable=g-import-not-at-top
   params = {'w': np.ones((3, 2), np.float32), 'b': np.zeros(2, np.float32)}
@@ -252,7 +252,7 @@ def test_restore_of_another_state_layout_is_one_clear_error(tmp_path):
   ckpt.close()
   ckpt = checkpoint.Checkpointer(str(tmp_path))
   like = {'params': params, 'opt': common.adam(1e-3).init(params)}
-  with pytest.raises(ValueError) as error:
+  with pytest.raises(checkpoint.LayoutMismatch) as error:
     ckpt.restore(7, like)
   ckpt.close()
   message = str(error.value)
