@@ -6,6 +6,10 @@ them), and writes a markdown table, a CSV and one plot per maze:
 
   python experiments/figure2_report.py --runs=/tmp/figure2 --out=experiments/results/figure2
 
+A run trained in parts (``--first_seed``; directories MAZE_ALGO[_mM]_seedsA-B,
+as gpu_figure2.sh names them) is merged by seed into one row, over the steps
+that every part evaluated.
+
 Columns: the final score (mean and standard deviation across seeds), the
 mean over all evaluations of the across-seed mean and of the across-seed
 standard deviation (Figure 2's variance comparison), and the mean of the last
@@ -17,6 +21,7 @@ from __future__ import annotations
 import csv
 import glob
 import os
+import re
 
 from absl import app
 from absl import flags
@@ -31,6 +36,12 @@ _UP_TO = flags.DEFINE_integer(
 
 def load_scores(run_dir: str, up_to: int | None = None):
   """eval.csv -> (steps (T,), normalised scores (T, S)), steps <= up_to."""
+  steps, _, scores = load_seed_scores(run_dir, up_to)
+  return steps, scores
+
+
+def load_seed_scores(run_dir: str, up_to: int | None = None):
+  """eval.csv -> (steps (T,), seed indices (S,), scores (T, S))."""
   by_step: dict[int, dict[int, float]] = {}
   with open(os.path.join(run_dir, 'eval.csv')) as f:
     for row in csv.DictReader(f):
@@ -43,7 +54,32 @@ def load_scores(run_dir: str, up_to: int | None = None):
   steps = np.array(sorted(by_step))
   seeds = sorted(by_step[steps[0]])
   scores = np.array([[by_step[s][i] for i in seeds] for s in steps])
-  return steps, scores
+  return steps, np.array(seeds), scores
+
+
+_PART = re.compile(r'_seeds\d+-\d+$')
+
+
+def run_name(directory_name: str) -> str:
+  """'medium_exbc_m10_seeds0-4' -> 'medium_exbc_m10' (the run it is part of)."""
+  return _PART.sub('', directory_name)
+
+
+def merge_parts(run_dirs, up_to: int | None = None):
+  """The parts of one run -> (steps, scores (T, S)) over the steps every part
+  evaluated, seeds in index order. Overlapping seeds are an error."""
+  loaded = [load_seed_scores(d, up_to) for d in run_dirs]
+  common = sorted(set.intersection(*(set(s.tolist()) for s, _, _ in loaded)))
+  if not common:
+    raise ValueError(f'{", ".join(run_dirs)}: the parts share no evaluation '
+                     f'step')
+  seeds = np.concatenate([ids for _, ids, _ in loaded])
+  if len(set(seeds.tolist())) != len(seeds):
+    raise ValueError(f'{", ".join(run_dirs)}: the parts overlap in seeds '
+                     f'{sorted(seeds.tolist())}')
+  columns = np.concatenate(
+      [scores[np.isin(steps, common)] for steps, _, scores in loaded], axis=1)
+  return np.array(common), columns[:, np.argsort(seeds)]
 
 
 def summarize(steps, scores) -> dict:
@@ -73,12 +109,17 @@ def main(argv):
                 if os.path.exists(os.path.join(d, 'eval.csv')))
   if not runs:
     raise app.UsageError(f'no run directories with eval.csv in {_RUNS.value}')
-  rows, curves = [], {}
+  groups: dict[str, list[str]] = {}
   for run_dir in runs:
-    name = os.path.basename(run_dir)
+    groups.setdefault(run_name(os.path.basename(run_dir)), []).append(run_dir)
+  rows, curves = [], {}
+  for name, run_dirs in groups.items():
     maze, method = label(name)
-    steps, scores = load_scores(run_dir, _UP_TO.value)
-    rows.append(dict(maze=maze, method=method, run=name,
+    try:
+      steps, scores = merge_parts(run_dirs, _UP_TO.value)
+    except ValueError as e:
+      raise app.UsageError(str(e)) from None
+    rows.append(dict(maze=maze, method=method, run=name, parts=len(run_dirs),
                      **summarize(steps, scores)))
     curves.setdefault(maze, []).append((method, steps, scores))
 
@@ -92,7 +133,9 @@ def main(argv):
            'last 5 evals |', '|' + ' --- |' * 8]
   for r in rows:
     lines.append(
-        f"| {r['maze']} | {r['method']} | {r['seeds']} | {r['last_step']:,} |"
+        f"| {r['maze']} | {r['method']} | {r['seeds']}"
+        + (f" (in {r['parts']} programs)" if r['parts'] > 1 else '')
+        + f" | {r['last_step']:,} |"
         f" {r['final_mean']:.1f} ± {r['final_std']:.1f} |"
         f" {r['training_mean']:.1f} | {r['training_std']:.1f} |"
         f" {r['last5_mean']:.1f} |")

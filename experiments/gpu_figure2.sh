@@ -3,13 +3,19 @@
 # and ImBC, 10 seeds each in one compiled program, on maze2d-umaze/medium.
 # Usage (device tool, carry .whl):
 #   bash experiments/gpu_figure2.sh STEPS RUN [RUN ...]
-# where RUN is MAZE:ALGO[:M], e.g. umaze:exbc:10 or medium:imbc.
+# where RUN is MAZE:ALGO[:M][@FIRST-LAST], e.g. umaze:exbc:10 or medium:imbc.
+# @FIRST-LAST trains only seeds FIRST..LAST of the 10 (--first_seed), each
+# equal to that seed of the 10-seed program up to float rounding, in its own
+# directory MAZE_ALGO[_mM]_seedsFIRST-LAST; figure2_report.py merges the parts.
+# A run too long for one call can so be split into parts that each finish in
+# one, since a checkpoint left on a machine that is taken back is lost.
 # Runs live in runs/figure2/ (ignored by git, so kept on a warm machine between
 # calls). Each call works for about FIGURE2_SECONDS (default 540) of wall
 # time: the run in progress then checkpoints and stops (--time_limit_seconds,
 # 45 s below what is left, for start-up and the last chunk and checkpoint),
 # and the same command in the next call resumes it; finished runs are skipped.
-# Every run's summary.json, eval.csv and config.json, and the log, come back in
+# Every run's summary.json, eval.csv, metrics.csv (the losses and weights per
+# chunk) and config.json, and the log, come back in
 # $OUT/figure2.tar.gz (also packed every 30 s). Extra flags for every run can
 # be given in FIGURE2_FLAGS.
 set -uo pipefail
@@ -20,13 +26,19 @@ budget=${FIGURE2_SECONDS:-540}
 root=runs/figure2
 mkdir -p "$root"
 pack() { (cd "$root" && tar czf "$OUT/.figure2.tar.gz" log.txt */eval.csv \
-  */config.json $(ls */summary.json 2>/dev/null) 2>/dev/null \
+  */metrics.csv */config.json $(ls */summary.json 2>/dev/null) 2>/dev/null \
   && mv "$OUT/.figure2.tar.gz" "$OUT/figure2.tar.gz"); }
 (while sleep 30; do pack; done) &
 packer=$!
 for spec in "$@"; do
+  part=""
+  [[ "$spec" == *@* ]] && part=${spec#*@} && spec=${spec%@*}
   IFS=: read -r maze algo heads <<<"$spec"
-  name="${maze}_${algo}${heads:+_m$heads}"
+  name="${maze}_${algo}${heads:+_m$heads}${part:+_seeds$part}"
+  seeds=10 first=0
+  if [[ -n "$part" ]]; then
+    first=${part%-*}; seeds=$(( ${part#*-} - first + 1 ))
+  fi
   if [[ -f "$root/$name/summary.json" ]]; then
     echo "== $name: finished earlier" | tee -a "$root/log.txt"; continue
   fi
@@ -36,7 +48,8 @@ for spec in "$@"; do
       | tee -a "$root/log.txt"; break
   fi
   flags=(--algo="$algo" --preset=paper --dataset="maze2d-$maze-mjx-v1"
-         --seeds=10 --steps="$steps" --eval_every=10000 --eval_episodes=1000
+         --seeds="$seeds" --first_seed="$first" --steps="$steps"
+         --eval_every=10000 --eval_episodes=1000
          --workdir="$root/$name" --time_limit_seconds=$(( left - 45 )))
   [[ -n "$heads" ]] && flags+=(--mis_heads="$heads")
   echo "== $name: ${flags[*]} ${FIGURE2_FLAGS:-}" | tee -a "$root/log.txt"

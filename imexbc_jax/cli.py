@@ -79,6 +79,10 @@ _DEVICES = flags.DEFINE_string(
 _SEED = flags.DEFINE_integer('seed', 0, 'Root seed; seed i of the run uses '
                              'fold_in(key(seed), i).')
 _SEEDS = flags.DEFINE_integer('seeds', None, 'Seeds trained at once (vmap).')
+_FIRST_SEED = flags.DEFINE_integer(
+    'first_seed', 0, 'Index of the first seed: the run trains seeds '
+    'first_seed..first_seed+seeds-1, each equal to that seed of one larger '
+    'run, so a 10-seed run can be trained in self-contained parts.')
 _STEPS = flags.DEFINE_integer('steps', None, 'Gradient steps per seed.')
 _CHUNK = flags.DEFINE_integer('chunk_steps', None,
                               'Updates per jitted lax.scan chunk.')
@@ -243,6 +247,7 @@ def build_configs():
     checkpoint_every = max(chunk, 100_000 // chunk * chunk)
   try:
     run = train.RunConfig(workdir=_WORKDIR.value, seed=_SEED.value,
+                          first_seed=_FIRST_SEED.value,
                           devices=_num_devices(),
                           checkpoint_every=checkpoint_every,
                           keep_checkpoints=_KEEP_CHECKPOINTS.value,
@@ -374,6 +379,9 @@ def _prepare_workdir(run, identity: dict) -> bool:
     raise UserError(f'--workdir={workdir} holds another run (its config.json '
                     f'is unreadable or from an older version); choose a new '
                     f'--workdir or pass --overwrite')
+  # Workdirs written before --first_seed existed trained seeds from 0.
+  if isinstance(previous.get('run'), dict):
+    previous['run'].setdefault('first_seed', 0)
   difference = _first_difference(previous, json.loads(json.dumps(identity)))
   if difference:
     name, old, new = difference

@@ -70,7 +70,9 @@ def run_evaluation() -> dict:
   score = scores.normalized_score(float(per_seed.mean()), task, source)
   payload = dict(
       workdir=os.path.abspath(_WORKDIR.value), step=run.step, task=task,
-      episodes=episodes, seed=seed, per_seed_returns=per_seed.tolist(),
+      episodes=episodes, seed=seed,
+      first_seed=config['run'].get('first_seed', 0),
+      per_seed_returns=per_seed.tolist(),
       per_seed_return_se=per_seed_se.tolist(),
       return_mean=float(per_seed.mean()),
       return_se=train.across_seed_se(per_seed, per_seed_se),
@@ -99,7 +101,9 @@ def _main(argv):
         f"{len(result['per_seed_returns'])} seeds, {result['episodes']} "
         f"episodes each); normalized score "
         + ('n/a' if score is None else f'{score:.1f}'))
-  print('per-seed returns: '
+  first = result['first_seed']
+  print(f"per-seed returns (seeds {first}.."
+        f"{first + len(result['per_seed_returns']) - 1}): "
         + ' '.join(f'{r:.1f}' for r in result['per_seed_returns']))
   print(f"wrote {result['path']}")
 

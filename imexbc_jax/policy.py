@@ -96,14 +96,17 @@ def load_run(workdir: str, step: Optional[int] = None) -> LoadedRun:
 def numpy_policy(workdir: str, seed: int = 0,
                  step: Optional[int] = None) -> Callable[[np.ndarray],
                                                          np.ndarray]:
-  """A deterministic policy of seed ``seed``: obs (obs_dim,) or (B, obs_dim)
-  float -> actions of the same leading shape in [-1, 1], as NumPy float32."""
+  """A deterministic policy of seed ``seed`` (its index as in eval.csv, which
+  counts from the run's --first_seed): obs (obs_dim,) or (B, obs_dim) float ->
+  actions of the same leading shape in [-1, 1], as NumPy float32."""
   run = load_run(workdir, step)
   num_seeds = jax.tree_util.tree_leaves(run.actor_params)[0].shape[0]
-  if not 0 <= seed < num_seeds:
+  first = run.config['run'].get('first_seed', 0)
+  if not first <= seed < first + num_seeds:
     raise RunError(f'seed {seed} is not in the run: it trained seeds '
-                   f'0..{num_seeds - 1}')
-  params = jax.tree_util.tree_map(lambda x: x[seed], run.actor_params)
+                   f'{first}..{first + num_seeds - 1}')
+  params = jax.tree_util.tree_map(lambda x: x[seed - first],
+                                  run.actor_params)
   apply = jax.jit(run.algorithm.policy)
 
   def act(observations) -> np.ndarray:

@@ -35,6 +35,9 @@ class RunConfig:
   steps: int
   seeds: int = 1
   seed: int = 0
+  # Index of this run's first seed: seeds first_seed..first_seed+seeds-1 of
+  # the root seed, so a 10-seed run can be trained as self-contained parts.
+  first_seed: int = 0
   chunk_steps: int = 1000
   eval_every: int = 10_000
   eval_episodes: int = 100
@@ -55,6 +58,8 @@ class RunConfig:
     """Raises ValueError (one line, with the fix) for impossible settings."""
     if self.seeds < 1:
       raise ValueError(f'--seeds must be >= 1, got {self.seeds}')
+    if self.first_seed < 0:
+      raise ValueError(f'--first_seed must be >= 0, got {self.first_seed}')
     if self.steps < 1 or self.chunk_steps < 1:
       raise ValueError(f'--steps and --chunk_steps must be >= 1, got '
                        f'{self.steps} and {self.chunk_steps}')
@@ -98,15 +103,17 @@ class RunConfig:
     return self
 
 
-def seed_keys(seed: int, num_seeds: int) -> jax.Array:
-  """Per-seed training keys: key i = fold_in(split(PRNGKey(seed))[0], i).
+def seed_keys(seed: int, num_seeds: int, first_seed: int = 0) -> jax.Array:
+  """Training keys of seeds first_seed..first_seed+num_seeds-1:
+  key i = fold_in(split(PRNGKey(seed))[0], i).
 
   fold_in (not split(key, S)) makes key i independent of S, so seed i of a
-  10-seed run equals a 1-seed run given ``seed_keys(seed, 10)[i:i+1]``.
+  10-seed run equals seed i of any run that contains it, e.g.
+  ``seed_keys(seed, 10)[i:i+1] == seed_keys(seed, 1, first_seed=i)``.
   """
   train_root, _ = jax.random.split(jax.random.PRNGKey(seed))
   return jax.vmap(lambda i: jax.random.fold_in(train_root, i))(
-      jnp.arange(num_seeds))
+      first_seed + jnp.arange(num_seeds))
 
 
 def eval_key(seed: int) -> jax.Array:
@@ -277,12 +284,13 @@ class _StopSignals:
       signal.signal(signum, handler)
 
 
-def _check_finite(metrics: dict, step: int) -> None:
+def _check_finite(metrics: dict, step: int, first_seed: int = 0) -> None:
   for name, values in metrics.items():
     bad = np.flatnonzero(~np.isfinite(values))
     if bad.size:
       raise NonFiniteError(
-          f'{name} became {values[bad[0]]} in seed {int(bad[0])} during the '
+          f'{name} became {values[bad[0]]} in seed '
+          f'{first_seed + int(bad[0])} during the '
           f'chunk ending at step {step}; lower the learning rates or check '
           f'the dataset rewards')
 
@@ -372,7 +380,7 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
   """
   run.validate()
   workdir = run.workdir
-  keys = seed_keys(run.seed, run.seeds)
+  keys = seed_keys(run.seed, run.seeds, run.first_seed)
   states = init_states(algorithm, keys, run.devices)
   train_chunk = make_train_chunk(algorithm.update, run.chunk_steps,
                                  unroll=run.unroll, num_devices=run.devices)
@@ -430,9 +438,9 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
     rows = []
     for i in range(run.seeds):
       score = score_fn(float(mean[i]))
-      rows.append(dict(step=step, seed=i, return_mean=float(mean[i]),
-                       return_se=float(se[i]), normalized_score=score,
-                       episodes=returns.shape[1]))
+      rows.append(dict(step=step, seed=run.first_seed + i,
+                       return_mean=float(mean[i]), return_se=float(se[i]),
+                       normalized_score=score, episodes=returns.shape[1]))
     eval_log.write(rows)
     if tb is not None:
       tb.add_scalar('eval/return_mean', float(mean.mean()), step)
@@ -456,9 +464,9 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
         train_seconds += seconds
         timed_steps += run.chunk_steps
       metrics = {k: np.asarray(v) for k, v in metrics.items()}
-      _check_finite(metrics, step)
+      _check_finite(metrics, step, run.first_seed)
       metrics_log.write([
-          dict(step=step, seed=i,
+          dict(step=step, seed=run.first_seed + i,
                **{k: float(v[i]) for k, v in metrics.items()})
           for i in range(run.seeds)])
       if tb is not None:
@@ -501,6 +509,7 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
   summary = dict(
       run_info,
       seeds=run.seeds,
+      first_seed=run.first_seed,
       steps=run.steps,
       seed=run.seed,
       eval_episodes=run.eval_episodes,

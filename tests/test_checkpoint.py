@@ -201,6 +201,64 @@ def test_numpy_policy_matches_the_actor(straight_run):
     policy.numpy_policy(str(workdir), seed=2)
 
 
+
+def test_a_part_of_a_run_equals_those_seeds_of_the_whole_run(
+    tmp_path, data_file, straight_run):
+  """--first_seed=1 --seeds=1 trains seed 1 of the 2-seed run, on its own."""
+  import json  # pylint: disable=g-import-not-at-top
+  import shutil  # pylint: disable=g-import-not-at-top
+  from imexbc_jax import policy  # pylint: disable=g-import-not-at-top
+  _, whole_dir = straight_run
+  part_dir = tmp_path / 'part'
+  args = [f'--dataset={data_file}', '--env=maze2d-umaze', *TINY, '--seeds=1',
+          '--first_seed=1', f'--workdir={part_dir}']
+  result = _run(args, tmp_path)
+  assert result.returncode == 0, result.stderr[-3000:]
+
+  _, whole = _final_state(whole_dir)
+  _, part = _final_state(part_dir)
+  assert len(whole) == len(part) > 10
+  for x, y in zip(whole, part):
+    x, y = np.asarray(x), np.asarray(y)
+    assert x.shape[1:] == y.shape[1:] and y.shape[0] == 1
+    # Equal up to reassociation in batched matmuls of 2 vs 1 seeds.
+    np.testing.assert_allclose(x[1], y[0], rtol=2e-4, atol=2e-5)
+  rows = [l.split(',') for l in (part_dir / 'eval.csv').read_text().split()]
+  assert rows[0][:2] == ['step', 'seed'] and len(rows) == 2
+  assert rows[1][:2] == ['40', '1']
+  whole_rows = [l.split(',') for l in
+                (whole_dir / 'eval.csv').read_text().split()]
+  assert whole_rows[2][:2] == ['40', '1']
+  np.testing.assert_allclose(float(rows[1][2]), float(whole_rows[2][2]),
+                             rtol=1e-3, atol=1e-3)
+  summary = json.loads((part_dir / 'summary.json').read_text())
+  assert summary['first_seed'] == 1 and summary['seeds'] == 1
+
+  # The NumPy policy counts seeds as eval.csv does.
+  obs = np.random.default_rng(0).normal(size=(5, 4)).astype(np.float32)
+  np.testing.assert_allclose(policy.numpy_policy(str(part_dir), seed=1)(obs),
+                             policy.numpy_policy(str(whole_dir), seed=1)(obs),
+                             rtol=1e-3, atol=1e-4)
+  with pytest.raises(policy.RunError, match=r'seeds 1\.\.1'):
+    policy.numpy_policy(str(part_dir), seed=0)
+
+  # Another part is another run.
+  other = _run([*args, '--first_seed=0'], tmp_path)
+  assert other.returncode == 2
+  assert 'run.first_seed was 1 there and is 0 now' in _error_line(other)
+
+  # A workdir written before --first_seed existed (no first_seed in its
+  # identity) is the same run as --first_seed=0: it resumes, here to "done".
+  old_dir = tmp_path / 'old'
+  shutil.copytree(whole_dir, old_dir)
+  config = json.loads((old_dir / 'config.json').read_text())
+  del config['identity']['run']['first_seed']
+  (old_dir / 'config.json').write_text(json.dumps(config))
+  again = _run([f'--dataset={data_file}', '--env=maze2d-umaze', *TINY,
+                f'--workdir={old_dir}'], tmp_path)
+  assert again.returncode == 2
+  assert 'finished at step 40' in again.stderr
+
 def _tiny_imbc():
   import dataclasses  # pylint: disable=g-import-not-at-top
   from imexbc_jax import algos  # pylint: disable=g-import-not-at-top

@@ -14,7 +14,7 @@ sys.path.insert(0, os.path.join(REPO, 'experiments'))
 import figure2_report  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 
-def _write_eval_csv(run_dir, scores, steps):
+def _write_eval_csv(run_dir, scores, steps, first_seed=0):
   os.makedirs(run_dir)
   with open(os.path.join(run_dir, 'eval.csv'), 'w', newline='') as f:
     writer = csv.DictWriter(f, fieldnames=['step', 'seed', 'return_mean',
@@ -24,7 +24,8 @@ def _write_eval_csv(run_dir, scores, steps):
     # Rows out of seed order, as nothing guarantees the order.
     for t, step in enumerate(steps):
       for seed in reversed(range(scores.shape[1])):
-        writer.writerow(dict(step=step, seed=seed, return_mean=0.0,
+        writer.writerow(dict(step=step, seed=first_seed + seed,
+                             return_mean=0.0,
                              return_se=0.0,
                              normalized_score=scores[t, seed], episodes=10))
 
@@ -73,3 +74,43 @@ def test_outputs(tmp_path):
   with open(tmp_path / 'out' / 'fig2.csv') as f:
     assert len(list(csv.DictReader(f))) == 3
   assert (tmp_path / 'out' / 'fig2.png').stat().st_size > 1000
+
+
+def test_parts_of_a_run_merge_by_seed(tmp_path):
+  """Seeds 0-2 and 3-4 trained as two programs are one 5-seed row; a part
+  cut short limits the row to the steps both evaluated."""
+  rng = np.random.default_rng(2)
+  scores = rng.normal(50, 10, size=(4, 5))
+  steps = np.arange(1, 5) * 10_000
+  runs = tmp_path / 'runs'
+  _write_eval_csv(str(runs / 'medium_exbc_m10_seeds3-4'), scores[:3, 3:],
+                  steps[:3], first_seed=3)
+  _write_eval_csv(str(runs / 'medium_exbc_m10_seeds0-2'), scores[:, :3],
+                  steps)
+  assert (figure2_report.run_name('medium_exbc_m10_seeds3-4')
+          == 'medium_exbc_m10')
+  got_steps, got = figure2_report.merge_parts(
+      [str(runs / 'medium_exbc_m10_seeds3-4'),
+       str(runs / 'medium_exbc_m10_seeds0-2')])
+  np.testing.assert_array_equal(got_steps, steps[:3])
+  np.testing.assert_allclose(got, scores[:3])
+  out = tmp_path / 'out' / 'fig2'
+  proc = subprocess.run(
+      [sys.executable, os.path.join(REPO, 'experiments', 'figure2_report.py'),
+       f'--runs={runs}', f'--out={out}'],
+      capture_output=True, text=True, timeout=120, check=False)
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  table = (tmp_path / 'out' / 'fig2.md').read_text()
+  assert '| medium | ExBC M=10 | 5 (in 2 programs) | 30,000 |' in table
+  np.testing.assert_allclose(
+      float(table.split('|')[-5].split('±')[0]), scores[2].mean(), atol=0.06)
+
+  # Two parts holding the same seed are refused.
+  _write_eval_csv(str(runs / 'medium_exbc_m10_seeds2-2'), scores[:, 2:3],
+                  steps, first_seed=2)
+  proc = subprocess.run(
+      [sys.executable, os.path.join(REPO, 'experiments', 'figure2_report.py'),
+       f'--runs={runs}', f'--out={out}'],
+      capture_output=True, text=True, timeout=120, check=False)
+  assert proc.returncode != 0
+  assert 'overlap in seeds' in proc.stderr
