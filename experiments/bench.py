@@ -107,7 +107,10 @@ def parse_config(spec: str):
     else:
       value = type(current)(text)
     overrides[field] = value
-  return module, dataclasses.replace(config, **overrides).validate()
+  try:
+    return module, dataclasses.replace(config, **overrides).validate()
+  except ValueError as e:
+    raise app.UsageError(f'--config={spec}: {e}') from None
 
 
 def synthetic_dataset(size: int, obs_dim: int, act_dim: int, seed: int = 0):

@@ -20,7 +20,7 @@ log=$OUT/concurrency.txt
 bench() {
   python3 experiments/bench.py --task=maze2d --config="$config" \
     --chunk_steps=1000 --chunks=10 --seeds="$1" 2>&1 \
-    | grep -E 'upd/s/seed|rror'
+    | grep -E 'seeds=[0-9]+ .*upd/s/seed|rror'
 }
 pair() {
   echo "== $1: two processes of 5 seeds at once" | tee -a "$log"

@@ -18,6 +18,9 @@
 # chunk) and config.json, and the log, come back in
 # $OUT/figure2.tar.gz (also packed every 30 s). Extra flags for every run can
 # be given in FIGURE2_FLAGS.
+# FIGURE2_MPS=1 starts all the RUNs at once, as separate processes sharing
+# the GPU through CUDA MPS (gpu_concurrency_probe.sh measures whether that
+# beats one program), each with the whole call's time limit.
 set -uo pipefail
 start=$SECONDS
 source experiments/device_setup.sh || exit 1
@@ -30,6 +33,23 @@ pack() { (cd "$root" && tar czf "$OUT/.figure2.tar.gz" log.txt */eval.csv \
   && mv "$OUT/.figure2.tar.gz" "$OUT/figure2.tar.gz"); }
 (while sleep 30; do pack; done) &
 packer=$!
+mps=${FIGURE2_MPS:-0}
+if [[ "$mps" == 1 ]]; then
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
+  mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+  nvidia-cuda-mps-control -d || exit 1
+fi
+# One run: trains, then leaves its exit status in $root/NAME.status.
+train_one() {
+  local name=$1; shift
+  # shellcheck disable=SC2086
+  python3 -m imexbc_jax.cli "$@" ${FIGURE2_FLAGS:-} 2>&1 \
+    | grep -E "eval @|step [0-9]+0000/|final|rror|resuming|stopped" \
+    | sed "s/^/[$name] /" | tee -a "$root/log.txt"
+  echo "${PIPESTATUS[0]}" > "$root/$name.status"
+}
+names=() pids=()
 for spec in "$@"; do
   part=""
   [[ "$spec" == *@* ]] && part=${spec#*@} && spec=${spec%@*}
@@ -53,16 +73,26 @@ for spec in "$@"; do
          --workdir="$root/$name" --time_limit_seconds=$(( left - 45 )))
   [[ -n "$heads" ]] && flags+=(--mis_heads="$heads")
   echo "== $name: ${flags[*]} ${FIGURE2_FLAGS:-}" | tee -a "$root/log.txt"
-  # shellcheck disable=SC2086
-  python3 -m imexbc_jax.cli "${flags[@]}" ${FIGURE2_FLAGS:-} 2>&1 \
-    | grep -E "eval @|step [0-9]+0000/|final|rror|resuming|stopped" \
-    | tee -a "$root/log.txt"
-  status=${PIPESTATUS[0]}
+  names+=("$name")
+  if [[ "$mps" == 1 ]]; then
+    train_one "$name" "${flags[@]}" &
+    pids+=($!)
+    continue
+  fi
+  train_one "$name" "${flags[@]}"
   pack
-  if (( status == 3 )); then
+  if [[ "$(cat "$root/$name.status")" == 3 ]]; then
     echo "== $name: paused at the time limit; run the same command again" \
       | tee -a "$root/log.txt"; break
   fi
 done
+if [[ "$mps" == 1 ]]; then
+  (( ${#pids[@]} )) && wait "${pids[@]}"
+  for name in "${names[@]}"; do
+    [[ "$(cat "$root/$name.status")" == 3 ]] && echo "== $name: paused at" \
+      "the time limit; run the same command again" | tee -a "$root/log.txt"
+  done
+  echo quit | nvidia-cuda-mps-control
+fi
 kill "$packer" 2>/dev/null
 pack

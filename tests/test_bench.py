@@ -51,3 +51,15 @@ def test_bench_rejects_unknown_field():
       capture_output=True, text=True, timeout=120, check=False)
   assert proc.returncode != 0
   assert 'no_such_field' in proc.stderr
+
+
+def test_bench_names_an_impossible_config_in_one_line():
+  proc = subprocess.run(
+      [sys.executable, os.path.join(REPO, 'experiments', 'bench.py'),
+       '--config=exbc:ensemble_size=2', '--seeds=1'],
+      env=subprocess_env(), capture_output=True, text=True, timeout=120,
+      check=False)
+  assert proc.returncode != 0
+  assert 'Traceback' not in proc.stderr
+  assert ('--config=exbc:ensemble_size=2: topk=3 must lie in [1, '
+          'ensemble_size=2]') in proc.stderr

@@ -1,0 +1,77 @@
+"""experiments/gpu_figure2.sh on the CPU, tiny, with stubs for the GPU tools:
+a run split into parts by seed trains each part (here at once, the MPS
+mode), packs what comes back, and figure2_report.py merges the parts."""
+
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+
+from cli_helpers import subprocess_env
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ('--ensemble_size=2 --topk=1 --hidden_dims=16,16 --batch_size=32 '
+        '--eval_episodes=3 --eval_every=500 --chunk_steps=500')
+
+
+def _stub(path, text):
+  path.write_text('#!/bin/sh\n' + text)
+  path.chmod(0o755)
+
+
+def test_figure2_parts_run_at_once_and_merge(tmp_path):
+  (tmp_path / 'experiments').mkdir()
+  shutil.copy(os.path.join(REPO, 'experiments', 'gpu_figure2.sh'),
+              tmp_path / 'experiments')
+  # The device's setup installs wheels; here the repo and this Python serve.
+  (tmp_path / 'experiments' / 'device_setup.sh').write_text(
+      f'export PYTHONPATH={REPO} IMEXBC_DATA={tmp_path / "data"}\n')
+  bin_dir = tmp_path / 'bin'
+  bin_dir.mkdir()
+  _stub(bin_dir / 'python3', f'exec {sys.executable} "$@"\n')
+  _stub(bin_dir / 'nvidia-smi', 'echo stub GPU\n')
+  # Records its calls: '-d' starts the daemon, 'quit' on stdin stops it.
+  _stub(bin_dir / 'nvidia-cuda-mps-control',
+        f'if [ $# -gt 0 ]; then echo "args $*"; else echo "stdin $(cat)"; fi'
+        f' >> {tmp_path / "mps.log"}\n')
+  out = tmp_path / 'out'
+  out.mkdir()
+  env = subprocess_env(tmp_path, {
+      'PATH': f'{bin_dir}:{os.environ["PATH"]}', 'OUT': str(out),
+      'FIGURE2_MPS': '1', 'FIGURE2_FLAGS': TINY})
+  proc = subprocess.run(
+      ['bash', 'experiments/gpu_figure2.sh', '1000', 'umaze:exbc:2@0-0',
+       'umaze:exbc:2@1-2'], cwd=tmp_path, env=env, capture_output=True,
+      text=True, timeout=600, check=False)
+  assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+  # The daemon was started and stopped.
+  assert (tmp_path / 'mps.log').read_text().splitlines() == ['args -d',
+                                                             'stdin quit']
+  root = tmp_path / 'runs' / 'figure2'
+  for name, seeds in (('umaze_exbc_m2_seeds0-0', '--seeds=1 --first_seed=0'),
+                      ('umaze_exbc_m2_seeds1-2', '--seeds=2 --first_seed=1')):
+    assert (root / name / 'summary.json').exists(), proc.stdout[-3000:]
+    assert (root / f'{name}.status').read_text().strip() == '0'
+    assert seeds in proc.stdout
+  with tarfile.open(out / 'figure2.tar.gz') as tar:
+    packed = set(tar.getnames())
+  assert {'log.txt', 'umaze_exbc_m2_seeds1-2/eval.csv',
+          'umaze_exbc_m2_seeds1-2/metrics.csv',
+          'umaze_exbc_m2_seeds0-0/summary.json'} <= packed
+
+  report = subprocess.run(
+      [sys.executable, os.path.join(REPO, 'experiments', 'figure2_report.py'),
+       f'--runs={root}', f'--out={tmp_path / "report"}'],
+      capture_output=True, text=True, timeout=120, check=False)
+  assert report.returncode == 0, report.stderr[-2000:]
+  table = (tmp_path / 'report.md').read_text()
+  assert '| umaze | ExBC M=2 | 3 (in 2 programs) | 1,000 |' in table
+
+  # A second call skips the finished parts.
+  again = subprocess.run(
+      ['bash', 'experiments/gpu_figure2.sh', '1000', 'umaze:exbc:2@0-0'],
+      cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120,
+      check=False)
+  assert again.returncode == 0
+  assert 'umaze_exbc_m2_seeds0-0: finished earlier' in again.stdout
