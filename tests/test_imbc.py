@@ -82,6 +82,9 @@ def test_seed_i_of_many_equals_a_single_seed_run(setup):
     np.testing.assert_allclose(a[1], b[0], rtol=2e-4, atol=2e-5)
   # Keys of a run do not depend on how many seeds it has.
   np.testing.assert_array_equal(train.seed_keys(3, 10)[:2], keys)
+  # A part of a run (--first_seed) gets the keys of those seeds.
+  np.testing.assert_array_equal(train.seed_keys(3, 10)[4:7],
+                                train.seed_keys(3, 3, first_seed=4))
 
 
 def test_update_outputs_and_parameter_movement(setup):
