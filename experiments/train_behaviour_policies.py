@@ -35,6 +35,15 @@ PPO settings need ~15-20 min per task, brax's 20 evaluations (1000
 sequential steps each) included; --train_time_limit_s makes a 10-minute
 call end with the checkpoints reached by then (recorded in the metadata).
 
+Runs longer than one call (PPO): with --progress_dir=DIR, every checkpoint
+also lands in DIR/<task>/ with brax's training params (normaliser, policy
+and value networks) and progress.json. A run stopped by --train_time_limit_s
+then exits with status 3 instead of finishing; bring DIR back (a few MB) and
+run the same command again: it continues from the last checkpoint, with the
+remaining checkpoints at the same spacing, and finishes once all exist. A
+continuation restores the networks but starts a fresh optimiser state and
+fresh envs (brax restores params only); progress.json records each segment.
+
 CPU smoke run (minutes):
   PYTHONPATH=. python experiments/train_behaviour_policies.py --task=hopper \
       --num_timesteps=20000 --num_evals=3 --eval_episodes=16 \
@@ -47,8 +56,10 @@ import ast
 import dataclasses
 import datetime
 import functools
+import glob
 import importlib.metadata
 import inspect
+import json
 import math
 import os
 import shlex
@@ -180,6 +191,10 @@ _TRAIN_TIME_LIMIT = flags.DEFINE_float(
     'seconds from the start of training; the last checkpoint recorded is '
     'then the expert. For device calls of fixed length: leave ~2 min for '
     'start-up, our evaluation and writing.')
+_PROGRESS_DIR = flags.DEFINE_string(
+    'progress_dir', None, 'PPO: keep the run\'s progress in '
+    '<progress_dir>/<task>/ so that a run stopped by --train_time_limit_s '
+    'continues when the same command runs again (see the module docstring).')
 _HPARAMS = flags.DEFINE_list(
     'hparams', [], 'Overrides of the table, key=value (Python literals), '
     'e.g. num_envs=8,num_eval_envs=4; network.<key>=value for the network.')
@@ -284,6 +299,21 @@ def planned_env_steps(trainer: str, hp: dict[str, Any]) -> int:
   return prefill + iterations * steps * per_step
 
 
+def continuation_hparams(trainer: str, hp: dict[str, Any],
+                         done: int) -> dict[str, Any]:
+  """The trainer arguments of a run continued after ``done`` checkpoints:
+  the remaining ones, at the same env-step spacing as in ``hp``'s plan."""
+  total = hp['num_evals'] - 1
+  if not 0 < done < total:
+    raise ValueError(f'{done} of {total} checkpoints: nothing to continue')
+  per_checkpoint = planned_env_steps(trainer, hp) // total
+  remaining = total - done
+  out = dict(hp, num_timesteps=remaining * per_checkpoint,
+             num_evals=remaining + 1)
+  assert planned_env_steps(trainer, out) == remaining * per_checkpoint
+  return out
+
+
 def _json_ready(value):
   """Tuples to lists and numpy scalars to Python, for the metadata."""
   if isinstance(value, dict):
@@ -316,14 +346,21 @@ class CheckpointRecorder:
 
   def __init__(self, staging: str, width: int, activation: str,
                normalize: bool, metadata: dict[str, Any], t0: float,
-               time_limit_s: float | None = None):
+               time_limit_s: float | None = None,
+               previous: list[Checkpoint] | None = None, step_offset: int = 0,
+               on_saved=None):
     self._staging, self._width = staging, width
     self._activation, self._normalize = activation, normalize
     self._metadata, self._t0 = metadata, t0
     self._time_limit_s, self._last_save = time_limit_s, t0
     self._params: dict[int, Any] = {}
     self._evals: dict[int, dict[str, float]] = {}
-    self.checkpoints: list[Checkpoint] = []
+    # A continued run (--progress_dir) starts from its earlier checkpoints;
+    # brax counts this segment's env steps from 0.
+    self.checkpoints: list[Checkpoint] = list(previous or [])
+    self._step_offset = step_offset
+    # on_saved(checkpoint, segment_step) after each checkpoint is written.
+    self._on_saved = on_saved
 
   def on_params(self, step: int, normalizer_params, policy_params) -> None:
     if step <= 0:
@@ -345,10 +382,12 @@ class CheckpointRecorder:
     }
     self._maybe_save(int(step))
 
-  def _maybe_save(self, step: int) -> None:
-    if step not in self._params or step not in self._evals:
+  def _maybe_save(self, segment_step: int) -> None:
+    if segment_step not in self._params or segment_step not in self._evals:
       return
-    policy, ev = self._params.pop(step), self._evals.pop(step)
+    policy = self._params.pop(segment_step)
+    ev = self._evals.pop(segment_step)
+    step = self._step_offset + segment_step
     index = len(self.checkpoints)
     meta = dict(self._metadata, role='replay', checkpoint=index,
                 env_steps=step, brax_eval=dict(ev), date=_now())
@@ -363,6 +402,8 @@ class CheckpointRecorder:
           f'brax return {ev["episode_reward"]:10.1f} '
           f'+- {ev["episode_reward_std"]:7.1f}  '
           f'({time.perf_counter() - self._t0:.0f} s)', flush=True)
+    if self._on_saved is not None:
+      self._on_saved(self.checkpoints[-1], segment_step)
     self._stop_if_next_is_late()
 
   def _stop_if_next_is_late(self) -> None:
@@ -378,14 +419,104 @@ class CheckpointRecorder:
           f'{self._time_limit_s:g}')
 
 
+PROGRESS_FILE = 'progress.json'
+
+
+class Progress:
+  """A PPO run's progress in <progress_dir>/<task>/ (--progress_dir): its
+  identity, the checkpoints so far, where brax's params of the last one are,
+  and one entry per segment (call)."""
+
+  def __init__(self, directory: str, identity: dict[str, Any]):
+    self.directory = directory
+    path = os.path.join(directory, PROGRESS_FILE)
+    identity = _json_ready(identity)
+    if os.path.exists(path):
+      with open(path) as f:
+        self.state = json.load(f)
+      for key, value in identity.items():
+        if self.state['identity'].get(key) != value:
+          raise app.UsageError(
+              f'{path} holds another run ({key} differs); pass another '
+              f'--progress_dir or delete that folder to start again')
+    else:
+      self.state = dict(identity=identity, checkpoints=[], brax_params=None,
+                        segments=[])
+
+  def checkpoints(self) -> list[Checkpoint]:
+    out = []
+    for c in self.state['checkpoints']:
+      path = os.path.join(self.directory, c['file'])
+      out.append(Checkpoint(c['index'], c['env_steps'], path,
+                            behaviour.load_policy(path), c['brax_return'],
+                            c['brax_return_std']))
+    return out
+
+  def brax_params(self) -> str | None:
+    name = self.state['brax_params']
+    return None if name is None else os.path.join(self.directory, name)
+
+  def start_segment(self, seed: int, device: str) -> str:
+    """Records a new segment; returns the folder brax saves its params in
+    (one per segment: brax names saves by the segment's own step count)."""
+    index = len(self.state['segments'])
+    save_dir = f'brax_segment_{index}'
+    self.state['segments'].append(dict(
+        seed=seed, device=device, started=_now(), save_dir=save_dir,
+        start_env_steps=(self.state['checkpoints'][-1]['env_steps']
+                         if self.state['checkpoints'] else 0),
+        checkpoints=0))
+    self._write()
+    return os.path.join(self.directory, save_dir)
+
+  def record(self, checkpoint: Checkpoint, segment_step: int,
+             wall_s: float) -> None:
+    """After a checkpoint is written: note it and brax's params of it, and
+    drop brax's earlier saves (only the last one is ever restored)."""
+    segment = self.state['segments'][-1]
+    name = os.path.join(segment['save_dir'], f'{segment_step:012d}')
+    if not os.path.isdir(os.path.join(self.directory, name)):
+      raise RuntimeError(f'brax saved no params for checkpoint '
+                         f'{checkpoint.index} (no {name})')
+    self.state['checkpoints'].append(dict(
+        index=checkpoint.index, env_steps=checkpoint.env_steps,
+        file=os.path.basename(checkpoint.path),
+        brax_return=checkpoint.brax_return,
+        brax_return_std=checkpoint.brax_return_std))
+    self.state['brax_params'] = name
+    segment.update(checkpoints=segment['checkpoints'] + 1,
+                   end_env_steps=checkpoint.env_steps,
+                   wall_s=round(wall_s, 1), updated=_now())
+    self._write()
+    for folder in sorted(glob.glob(os.path.join(self.directory,
+                                                'brax_segment_*', '*'))):
+      if os.path.relpath(folder, self.directory) != name:
+        shutil.rmtree(folder)
+
+  def _write(self) -> None:
+    train_lib.write_json_atomic(os.path.join(self.directory, PROGRESS_FILE),
+                                _json_ready(self.state))
+
+
 def train_checkpoints(env, trainer: str, hp: dict[str, Any], seed: int,
-                      recorder: CheckpointRecorder, staging: str) -> None:
-  """Runs brax's trainer on ``env``; the recorder receives every checkpoint."""
+                      recorder: CheckpointRecorder, staging: str,
+                      brax_save_dir: str | None = None,
+                      brax_restore: str | None = None) -> None:
+  """Runs brax's trainer on ``env``; the recorder receives every checkpoint.
+
+  PPO only: ``brax_save_dir`` makes brax save its params (normaliser, policy,
+  value) at every checkpoint, ``brax_restore`` starts from such a save.
+  """
   module = _trainer_module(trainer)
   kwargs = {k: v for k, v in hp.items() if k != 'network'}
   if trainer == 'ppo':
     from brax.training.agents.ppo import networks  # pylint: disable=g-import-not-at-top
     factory = functools.partial(networks.make_ppo_networks, **hp['network'])
+    if brax_save_dir is not None:
+      kwargs['save_checkpoint_path'] = brax_save_dir
+    if brax_restore is not None:
+      kwargs.update(restore_checkpoint_path=brax_restore,
+                    restore_value_fn=True)
     module.train(
         environment=env, seed=seed, network_factory=factory,
         progress_fn=recorder.on_eval,
@@ -558,21 +689,61 @@ def main(argv):
 
   task_dir = os.path.join(_OUT_DIR.value, task)
   os.makedirs(task_dir, exist_ok=True)
-  staging = tempfile.mkdtemp(prefix='.training-', dir=task_dir)
+  total = hp['num_evals'] - 1
+  progress, previous, train_hp, segment_seed = None, [], hp, seed
+  brax_save_dir = brax_restore = None
+  if _PROGRESS_DIR.value:
+    if trainer != 'ppo':
+      raise app.UsageError('--progress_dir needs --trainer=ppo: brax\'s SAC '
+                           'cannot start from saved params')
+    staging = os.path.join(_PROGRESS_DIR.value, task)
+    os.makedirs(staging, exist_ok=True)
+    progress = Progress(staging, dict(task=task, trainer=trainer, seed=seed,
+                                      hyper_parameters=hp))
+    previous = progress.checkpoints()
+    remaining = total - len(previous)
+    if previous and remaining > 0:
+      train_hp = continuation_hparams(trainer, hp, len(previous))
+      segment_seed = seed + len(progress.state['segments'])
+      brax_restore = progress.brax_params()
+      print(f'continuing after checkpoint {len(previous) - 1} '
+            f'({previous[-1].env_steps:,d} env steps): {remaining} to go, '
+            f'segment seed {segment_seed}', flush=True)
+  else:
+    staging = tempfile.mkdtemp(prefix='.training-', dir=task_dir)
   t0 = time.perf_counter()
+
+  def on_saved(checkpoint, segment_step):
+    if progress is not None:
+      progress.record(checkpoint, segment_step, time.perf_counter() - t0)
+
   recorder = CheckpointRecorder(
       staging, width=max(2, len(str(hp['num_evals'] - 2))),
       activation=ACTIVATION[trainer],
       normalize=bool(hp.get('normalize_observations')), metadata=metadata,
-      t0=t0, time_limit_s=_TRAIN_TIME_LIMIT.value)
+      t0=t0, time_limit_s=_TRAIN_TIME_LIMIT.value, previous=previous,
+      step_offset=previous[-1].env_steps if previous else 0,
+      on_saved=on_saved)
   stopped_early = False
-  try:
-    train_checkpoints(env, trainer, hp, seed, recorder, staging)
-  except TrainingTimeUp as stop:
-    print(stop, flush=True)
-    stopped_early = True
+  if len(previous) < total:
+    if progress is not None:
+      brax_save_dir = progress.start_segment(segment_seed,
+                                             metadata['device'])
+    try:
+      train_checkpoints(env, trainer, train_hp, segment_seed, recorder,
+                        staging, brax_save_dir, brax_restore)
+    except TrainingTimeUp as stop:
+      print(stop, flush=True)
+      stopped_early = True
   train_s = time.perf_counter() - t0
   checkpoints = recorder.checkpoints
+  if progress is not None and len(checkpoints) < total:
+    print(f'paused with {len(checkpoints)} of {total} checkpoints: keep '
+          f'{staging} and run the same command again to continue',
+          flush=True)
+    sys.exit(3)
+  # The time limit may fire after the last checkpoint: that run is whole.
+  stopped_early = len(checkpoints) < total
   if len(checkpoints) < 2:
     raise RuntimeError(f'only {len(checkpoints)} checkpoints were recorded; '
                        f'staged files are in {staging}')
@@ -599,6 +770,8 @@ def main(argv):
                 measured_by='imexbc_jax MJX evaluator, stochastic policy',
                 training_stopped_at_time_limit=stopped_early,
                 final_training_env_steps=expert.env_steps, date=_now())
+    if progress is not None:
+      meta['training_segments'] = progress.state['segments']
     if name == 'medium':
       meta['selection'] = selection
     named[name] = dataclasses.replace(c.policy, metadata=_json_ready(meta))
