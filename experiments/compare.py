@@ -18,6 +18,12 @@ seeds (of each seed's evaluation mean over its episodes, averaged over
 seeds), the mean over training, and updates/s; the plot has one panel per
 dataset with every method's across-seed mean curve and ±1 std band.
 --report_only skips training and reports what ROOT holds.
+
+--parts=P trains each pair as P self-contained programs over consecutive
+seeds (``--first_seed``; ROOT/METHOD__DATASET__seedsA-B), each equal to those
+seeds of the one program up to float rounding, so that a pair longer than one
+10-minute device call finishes part by part; the report merges a pair's
+parts by seed once all are finished and gives the number of programs.
 """
 
 from __future__ import annotations
@@ -50,6 +56,8 @@ _TRAIN_FLAGS = flags.DEFINE_string('train_flags', '', 'Extra flags for every '
 _ROOT = flags.DEFINE_string('root', None, 'Directory of the run directories.')
 _OUT = flags.DEFINE_string('out', None, 'Report prefix (.md, .csv, .png).')
 _REPORT_ONLY = flags.DEFINE_bool('report_only', False, 'Only report.')
+_PARTS = flags.DEFINE_integer('parts', 1, 'Programs per pair, each training '
+                              'consecutive seeds (see the docstring).')
 
 
 def method_flags(method: str) -> list[str]:
@@ -64,24 +72,56 @@ def run_name(method: str, dataset: str) -> str:
   return f'{method}__{os.path.splitext(os.path.basename(dataset))[0]}'
 
 
+def seed_parts(seeds: int, parts: int) -> list[tuple[int, int]]:
+  """(first seed, seeds) of each part: consecutive, sizes differing by <= 1."""
+  if not 1 <= parts <= seeds:
+    raise app.UsageError(f'--parts={parts} must lie in [1, --seeds={seeds}]')
+  bounds = [seeds * k // parts for k in range(parts + 1)]
+  return [(a, b - a) for a, b in zip(bounds, bounds[1:])]
+
+
+def part_dirs(method: str, dataset: str) -> list[tuple[str, int, int]]:
+  """(workdir, first seed, seeds) of each part of a pair."""
+  base = os.path.join(_ROOT.value, run_name(method, dataset))
+  if _PARTS.value == 1:
+    return [(base, 0, _SEEDS.value)]
+  return [(f'{base}__seeds{first}-{first + count - 1}', first, count)
+          for first, count in seed_parts(_SEEDS.value, _PARTS.value)]
+
+
 def train_pair(method: str, dataset: str) -> int:
-  """Runs one pair to completion (or to its time limit); returns the status."""
-  workdir = os.path.join(_ROOT.value, run_name(method, dataset))
-  if os.path.exists(os.path.join(workdir, 'summary.json')):
-    print(f'== {run_name(method, dataset)}: finished earlier', flush=True)
-    return 0
-  command = [sys.executable, '-m', 'imexbc_jax.cli', *method_flags(method),
-             f'--dataset={dataset}', f'--seeds={_SEEDS.value}',
-             f'--steps={_STEPS.value}', f'--eval_every={_EVAL_EVERY.value}',
-             f'--eval_episodes={_EVAL_EPISODES.value}', f'--workdir={workdir}',
-             *([f'--preset={_PRESET.value}'] if _PRESET.value else []),
-             *_TRAIN_FLAGS.value.split()]
-  print(f'== {run_name(method, dataset)}: {" ".join(command[2:])}', flush=True)
-  return subprocess.run(command, check=False).returncode
+  """Runs one pair's parts to completion, or until one reaches its time
+  limit; returns the first nonzero status, else 0."""
+  for workdir, first, count in part_dirs(method, dataset):
+    name = os.path.basename(workdir)
+    if os.path.exists(os.path.join(workdir, 'summary.json')):
+      print(f'== {name}: finished earlier', flush=True)
+      continue
+    command = [sys.executable, '-m', 'imexbc_jax.cli', *method_flags(method),
+               f'--dataset={dataset}', f'--seeds={count}',
+               *([f'--first_seed={first}'] if _PARTS.value > 1 else []),
+               f'--steps={_STEPS.value}', f'--eval_every={_EVAL_EVERY.value}',
+               f'--eval_episodes={_EVAL_EPISODES.value}',
+               f'--workdir={workdir}',
+               *([f'--preset={_PRESET.value}'] if _PRESET.value else []),
+               *_TRAIN_FLAGS.value.split()]
+    print(f'== {name}: {" ".join(command[2:])}', flush=True)
+    status = subprocess.run(command, check=False).returncode
+    if status:
+      return status
+  return 0
 
 
 def load_run(run_dir: str):
   """-> (summary dict, steps (T,), normalised scores (T, S))."""
+  summary, by_step = _read_run(run_dir)
+  steps = np.array(sorted(by_step))
+  seeds = sorted(by_step[steps[0]])
+  scores = np.array([[by_step[s][i] for i in seeds] for s in steps])
+  return summary, steps, scores
+
+
+def _read_run(run_dir: str):
   with open(os.path.join(run_dir, 'summary.json')) as f:
     summary = json.load(f)
   by_step: dict[int, dict[int, float]] = {}
@@ -90,10 +130,46 @@ def load_run(run_dir: str):
       value = row['normalized_score']
       by_step.setdefault(int(row['step']), {})[int(row['seed'])] = (
           float(value) if value not in ('', 'None') else np.nan)
-  steps = np.array(sorted(by_step))
-  seeds = sorted(by_step[steps[0]])
+  return summary, by_step
+
+
+# Per-seed lists of summary.json that the parts of a pair concatenate.
+_PER_SEED = ('per_seed_normalized_scores', 'per_seed_return_se',
+             'per_seed_returns')
+
+
+def load_parts(run_dirs: list[str]):
+  """The finished parts of one pair as one run: (summary, steps, scores),
+  seeds in index order; the timing is the mean over the parts' programs."""
+  loaded = [_read_run(d) for d in run_dirs]
+  summaries = [s for s, _ in loaded]
+  firsts = [s.get('first_seed', 0) for s in summaries]
+  order = np.argsort(firsts)
+  summaries = [summaries[i] for i in order]
+  by_step: dict[int, dict[int, float]] = {}
+  for i in order:
+    for step, row in loaded[i][1].items():
+      by_step.setdefault(step, {}).update(row)
+  # The steps that every part evaluated.
+  seeds = sorted(set().union(*(set(row) for row in by_step.values())))
+  steps = np.array([s for s in sorted(by_step)
+                    if len(by_step[s]) == len(seeds)])
   scores = np.array([[by_step[s][i] for i in seeds] for s in steps])
-  return summary, steps, scores
+  merged = dict(summaries[0], seeds=sum(s['seeds'] for s in summaries),
+                first_seed=summaries[0].get('first_seed', 0),
+                programs=len(summaries))
+  for key in _PER_SEED:
+    if all(s.get(key) is not None for s in summaries):
+      merged[key] = [x for s in summaries for x in s[key]]
+  if 'per_seed_returns' in merged:
+    merged['final_return_mean'] = float(np.mean(merged['per_seed_returns']))
+  timings = [s.get('timing', {}) for s in summaries]
+  merged['timing'] = dict(timings[0])
+  for key in ('updates_per_second_per_seed', 'seed_updates_per_second'):
+    values = [t.get(key) for t in timings]
+    merged['timing'][key] = (None if None in values
+                             else float(np.mean(values)))
+  return merged, steps, scores
 
 
 def summarize(summary: dict, scores: np.ndarray) -> dict:
@@ -109,7 +185,8 @@ def summarize(summary: dict, scores: np.ndarray) -> dict:
         r_max - r_min)
   timing = summary.get('timing', {})
   return dict(
-      seeds=summary['seeds'], steps=summary['steps'],
+      seeds=summary['seeds'], programs=summary.get('programs', 1),
+      steps=summary['steps'],
       final_mean=float(final.mean()),
       final_std=float(final.std(ddof=1)) if final.size > 1 else 0.0,
       se_within_seeds=se_within,
@@ -128,11 +205,15 @@ def _fmt(x, spec='.1f'):
 def report(pairs, out: str) -> list[dict]:
   rows, curves = [], {}
   for method, dataset in pairs:
-    run_dir = os.path.join(_ROOT.value, run_name(method, dataset))
-    if not os.path.exists(os.path.join(run_dir, 'summary.json')):
-      print(f'!! {run_name(method, dataset)}: no summary.json, left out')
+    run_dirs = [d for d, _, _ in part_dirs(method, dataset)]
+    missing = [os.path.basename(d) for d in run_dirs
+               if not os.path.exists(os.path.join(d, 'summary.json'))]
+    if missing:
+      print(f'!! {run_name(method, dataset)}: no summary.json in '
+            f'{", ".join(missing)}, left out')
       continue
-    summary, steps, scores = load_run(run_dir)
+    summary, steps, scores = (load_run(run_dirs[0]) if len(run_dirs) == 1
+                              else load_parts(run_dirs))
     rows.append(dict(method=method, dataset=summary['dataset'],
                      **summarize(summary, scores)))
     curves.setdefault(summary['dataset'], []).append((method, steps, scores))
@@ -145,11 +226,13 @@ def report(pairs, out: str) -> list[dict]:
     writer.writerows(rows)
   lines = ['| dataset | method | seeds | steps | final normalised (mean ± std '
            'across seeds) | SE within seeds | mean over training | '
-           'updates/s per seed | seed-updates/s | device |',
+           'updates/s per seed | seed-updates/s (per program) | device |',
            '|' + ' --- |' * 10]
   for r in rows:
     lines.append(
-        f"| {r['dataset']} | {r['method']} | {r['seeds']} | {r['steps']:,} | "
+        f"| {r['dataset']} | {r['method']} | {r['seeds']}"
+        + (f" (in {r['programs']} programs)" if r['programs'] > 1 else '')
+        + f" | {r['steps']:,} | "
         f"{_fmt(r['final_mean'])} ± {_fmt(r['final_std'])} | "
         f"{_fmt(r['se_within_seeds'], '.2f')} | {_fmt(r['training_mean'])} | "
         f"{_fmt(r['updates_per_second_per_seed'], ',.0f')} | "

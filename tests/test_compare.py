@@ -24,7 +24,8 @@ def _compare(args, cwd, env_extra=None):
                         capture_output=True, text=True, timeout=600)
 
 
-def _fake_run(run_dir, scores, steps, return_se, r_min=0.0, r_max=200.0):
+def _fake_run(run_dir, scores, steps, return_se, r_min=0.0, r_max=200.0,
+              first_seed=0, rate=500.0):
   os.makedirs(run_dir)
   with open(os.path.join(run_dir, 'eval.csv'), 'w', newline='') as f:
     writer = csv.DictWriter(f, fieldnames=['step', 'seed', 'return_mean',
@@ -33,16 +34,18 @@ def _fake_run(run_dir, scores, steps, return_se, r_min=0.0, r_max=200.0):
     writer.writeheader()
     for t, step in enumerate(steps):
       for seed in range(scores.shape[1]):
-        writer.writerow(dict(step=step, seed=seed, return_mean=0.0,
+        writer.writerow(dict(step=step, seed=first_seed + seed,
+                             return_mean=0.0,
                              return_se=0.0, normalized_score=scores[t, seed],
                              episodes=10))
   summary = dict(dataset='maze2d-umaze-mjx-v1', seeds=scores.shape[1],
-                 steps=int(steps[-1]),
+                 first_seed=first_seed, steps=int(steps[-1]),
                  per_seed_normalized_scores=list(scores[-1]),
                  per_seed_return_se=list(return_se), expert_return=r_max,
                  random_return=r_min, final_return_mean=1.0,
-                 timing=dict(updates_per_second_per_seed=500.0,
-                             seed_updates_per_second=5000.0, device='cpu'))
+                 timing=dict(updates_per_second_per_seed=rate,
+                             seed_updates_per_second=rate * scores.shape[1],
+                             device='cpu'))
   with open(os.path.join(run_dir, 'summary.json'), 'w') as f:
     json.dump(summary, f)
 
@@ -74,6 +77,69 @@ def test_report_matches_numpy(tmp_path):
   table = open(str(out) + '.md').read()
   assert table.count('\n') == 4  # header, rule, two rows
   assert os.path.getsize(str(out) + '.png') > 1000
+
+
+def test_parts_of_a_pair_report_as_one_run(tmp_path):
+  """--parts=2 with 5 seeds: seeds 0-1 and 2-4 in two programs are one row
+  whose statistics are those of the 5 seeds together."""
+  # In a subprocess: compare.py's flags would clash with the CLI's here.
+  splits = subprocess.run(
+      [sys.executable, '-c', 'import sys; sys.path.insert(0, sys.argv[1]); '
+       'import compare; print(compare.seed_parts(5, 2), '
+       'compare.seed_parts(10, 3))', os.path.join(REPO, 'experiments')],
+      capture_output=True, text=True, timeout=120, check=True).stdout
+  assert splits.split() == '[(0, 2), (2, 3)] [(0, 3), (3, 3), (6, 4)]'.split()
+  rng = np.random.default_rng(3)
+  steps = np.array([10, 20, 30])
+  scores = rng.normal(50, 10, size=(3, 5))
+  se = rng.uniform(1, 3, size=5)
+  root = tmp_path / 'runs'
+  # Written out of order: the report orders the parts by their first seed.
+  _fake_run(str(root / 'iql__maze2d-umaze-mjx-v1__seeds2-4'), scores[:, 2:],
+            steps, se[2:], first_seed=2, rate=300.0)
+  _fake_run(str(root / 'iql__maze2d-umaze-mjx-v1__seeds0-1'), scores[:, :2],
+            steps, se[:2], rate=500.0)
+  out = tmp_path / 'cmp'
+  args = ['--methods=iql', '--datasets=maze2d-umaze-mjx-v1', '--report_only',
+          '--seeds=5', '--parts=2', f'--root={root}', f'--out={out}']
+  result = _compare(args, tmp_path)
+  assert result.returncode == 0, result.stderr[-2000:]
+  with open(str(out) + '.csv') as f:
+    (row,) = list(csv.DictReader(f))
+  assert (row['seeds'], row['programs']) == ('5', '2')
+  np.testing.assert_allclose(float(row['final_mean']), scores[-1].mean())
+  np.testing.assert_allclose(float(row['final_std']), scores[-1].std(ddof=1))
+  np.testing.assert_allclose(float(row['se_within_seeds']),
+                             se.mean() * 100 / 200.0)
+  np.testing.assert_allclose(float(row['training_mean']), scores.mean())
+  np.testing.assert_allclose(float(row['updates_per_second_per_seed']), 400.0)
+  assert '| iql | 5 (in 2 programs) | 30 |' in open(str(out) + '.md').read()
+  # A missing part leaves the pair out rather than reporting 2 of 5 seeds.
+  import shutil  # pylint: disable=g-import-not-at-top
+  shutil.rmtree(root / 'iql__maze2d-umaze-mjx-v1__seeds2-4')
+  result = _compare(args, tmp_path)
+  assert result.returncode != 0
+  assert 'iql__maze2d-umaze-mjx-v1__seeds2-4, left out' in result.stdout
+
+
+def test_sweep_runs_a_baseline_in_two_parts(tmp_path):
+  """--parts=2 trains seeds 0 and 1 as two imexbc-train programs."""
+  data = tmp_path / 'maze-tiny.hdf5'
+  write_d4rl_file(data, n=2000, obs_dim=4, act_dim=2)
+  args = ['--methods=td3_bc', f'--datasets={data}', '--seeds=2', '--parts=2',
+          '--steps=40', '--eval_every=20', '--eval_episodes=3', '--preset=',
+          f'--root={tmp_path / "runs"}', f'--out={tmp_path / "cmp"}',
+          '--train_flags=--env=maze2d-umaze --chunk_steps=20 '
+          '--hidden_dims=16,16 --batch_size=32']
+  result = _compare(args, tmp_path)
+  assert result.returncode == 0, result.stderr[-3000:]
+  for first in (0, 1):
+    config = json.loads((tmp_path / 'runs' / f'td3_bc__maze-tiny__seeds'
+                         f'{first}-{first}' / 'config.json').read_text())
+    assert (config['run']['first_seed'], config['run']['seeds']) == (first, 1)
+  with open(tmp_path / 'cmp.csv') as f:
+    (row,) = list(csv.DictReader(f))
+  assert (row['seeds'], row['programs']) == ('2', '2')
 
 
 def test_sweep_runs_a_baseline_on_two_devices(tmp_path):
