@@ -6,55 +6,85 @@ import json
 import os
 import subprocess
 import sys
+import textwrap
 
-from absl import app
 import pytest
 
 from cli_helpers import subprocess_env
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(REPO, 'experiments'))
+PROGRESS_FILE = 'progress.json'
 
-import train_behaviour_policies as tbp  # pylint: disable=g-import-not-at-top,wrong-import-position
+
+def _run_with_script(code: str, tmp_path=None):
+  """Runs ``code`` in a fresh Python that has imported the script as tbp: the
+  script's absl flags would clash with the CLI's in this test process."""
+  prelude = ('import sys\n'
+             f'sys.path.insert(0, {os.path.join(REPO, "experiments")!r})\n'
+             'import train_behaviour_policies as tbp\n'
+             'from absl import app\n')
+  proc = subprocess.run(
+      [sys.executable, '-c', prelude + textwrap.dedent(code),
+       str(tmp_path or '')], env=dict(subprocess_env(), PYTHONPATH=REPO),
+      capture_output=True, text=True, timeout=300, check=False)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  return proc.stdout
 
 
 @pytest.mark.parametrize('task', ['hopper', 'halfcheetah'])
 def test_continued_plan_keeps_the_checkpoint_spacing(task):
-  hp = tbp.resolve_hparams(task, 'ppo', None, None, [])
-  total = hp['num_evals'] - 1
-  planned = tbp.planned_env_steps('ppo', hp)
-  per_checkpoint = planned // total
-  assert per_checkpoint * total == planned
-  for done in range(1, total):
-    segment = tbp.continuation_hparams('ppo', hp, done)
-    assert segment['num_evals'] == total - done + 1
-    assert (tbp.planned_env_steps('ppo', segment)
-            == (total - done) * per_checkpoint)
-    # Everything but the plan's length stays as in the table.
-    assert {k: v for k, v in segment.items()
-            if k not in ('num_timesteps', 'num_evals')} == {
-                k: v for k, v in hp.items()
-                if k not in ('num_timesteps', 'num_evals')}
-  with pytest.raises(ValueError, match='nothing to continue'):
-    tbp.continuation_hparams('ppo', hp, total)
+  out = _run_with_script(f"""
+      hp = tbp.resolve_hparams({task!r}, 'ppo', None, None, [])
+      total = hp['num_evals'] - 1
+      planned = tbp.planned_env_steps('ppo', hp)
+      per_checkpoint = planned // total
+      assert per_checkpoint * total == planned
+      plan = lambda d: {{k: v for k, v in d.items()
+                         if k not in ('num_timesteps', 'num_evals')}}
+      for done in range(1, total):
+        segment = tbp.continuation_hparams('ppo', hp, done)
+        assert segment['num_evals'] == total - done + 1, done
+        assert (tbp.planned_env_steps('ppo', segment)
+                == (total - done) * per_checkpoint), done
+        # Everything but the plan's length stays as in the table.
+        assert plan(segment) == plan(hp), done
+      try:
+        tbp.continuation_hparams('ppo', hp, total)
+      except ValueError as e:
+        assert 'nothing to continue' in str(e)
+      else:
+        raise AssertionError('continued a finished run')
+      print(total)
+      """)
+  assert int(out.split()[-1]) == 19
 
 
 def test_progress_of_another_run_is_refused(tmp_path):
-  identity = dict(task='hopper', trainer='ppo', seed=0,
-                  hyper_parameters=dict(num_evals=5, learning_rate=1e-3))
-  progress = tbp.Progress(str(tmp_path), identity)
-  assert progress.checkpoints() == [] and progress.brax_params() is None
-  save_dir = progress.start_segment(seed=0, device='cpu')
-  assert save_dir == str(tmp_path / 'brax_segment_0')
-  state = json.loads((tmp_path / tbp.PROGRESS_FILE).read_text())
-  assert state['segments'][0]['start_env_steps'] == 0
-  # The same run reads it back; another seed or other settings do not.
-  assert tbp.Progress(str(tmp_path), identity).state['segments']
-  with pytest.raises(app.UsageError, match='holds another run .seed'):
-    tbp.Progress(str(tmp_path), dict(identity, seed=1))
-  with pytest.raises(app.UsageError, match='hyper_parameters differs'):
-    tbp.Progress(str(tmp_path), dict(
-        identity, hyper_parameters=dict(num_evals=5, learning_rate=3e-4)))
+  _run_with_script("""
+      import json, os
+      directory = sys.argv[1]
+      identity = dict(task='hopper', trainer='ppo', seed=0,
+                      hyper_parameters=dict(num_evals=5, learning_rate=1e-3))
+      progress = tbp.Progress(directory, identity)
+      assert progress.checkpoints() == [] and progress.brax_params() is None
+      save_dir = progress.start_segment(seed=0, device='cpu')
+      assert save_dir == os.path.join(directory, 'brax_segment_0')
+      with open(os.path.join(directory, tbp.PROGRESS_FILE)) as f:
+        assert json.load(f)['segments'][0]['start_env_steps'] == 0
+      # The same run reads it back; another seed or other settings do not.
+      assert tbp.Progress(directory, identity).state['segments']
+      for other, field in (
+          (dict(identity, seed=1), 'seed'),
+          (dict(identity, hyper_parameters=dict(num_evals=5,
+                                                learning_rate=3e-4)),
+           'hyper_parameters')):
+        try:
+          tbp.Progress(directory, other)
+        except app.UsageError as e:
+          assert f'holds another run ({field} differs)' in str(e), e
+        else:
+          raise AssertionError(f'accepted another {field}')
+      """, tmp_path)
 
 
 SMOKE = ('num_envs=8,batch_size=8,num_minibatches=2,unroll_length=10,'
@@ -77,7 +107,7 @@ def test_a_paused_run_continues_to_every_checkpoint(tmp_path):
   assert first.returncode == 3, first.stderr[-3000:]
   assert 'paused with 2 of 3 checkpoints' in first.stdout
   state = json.loads(
-      (tmp_path / 'progress' / 'hopper' / tbp.PROGRESS_FILE).read_text())
+      (tmp_path / 'progress' / 'hopper' / PROGRESS_FILE).read_text())
   assert [c['env_steps'] for c in state['checkpoints']] == [800, 1600]
   assert not (tmp_path / 'out' / 'hopper' / 'expert.npz').exists()
 
