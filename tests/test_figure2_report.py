@@ -30,6 +30,13 @@ def _write_eval_csv(run_dir, scores, steps, first_seed=0):
                              normalized_score=scores[t, seed], episodes=10))
 
 
+def _report(runs, out):
+  return subprocess.run(
+      [sys.executable, os.path.join(REPO, 'experiments', 'figure2_report.py'),
+       f'--runs={runs}', f'--out={out}'],
+      capture_output=True, text=True, timeout=120, check=False)
+
+
 def test_statistics_match_numpy(tmp_path):
   rng = np.random.default_rng(0)
   scores = rng.normal(50, 10, size=(7, 4))
@@ -63,10 +70,7 @@ def test_outputs(tmp_path):
     _write_eval_csv(str(tmp_path / 'runs' / name),
                     rng.normal(50, 10, size=(3, 2)), steps)
   out = tmp_path / 'out' / 'fig2'
-  proc = subprocess.run(
-      [sys.executable, os.path.join(REPO, 'experiments', 'figure2_report.py'),
-       f'--runs={tmp_path / "runs"}', f'--out={out}'],
-      capture_output=True, text=True, timeout=120, check=False)
+  proc = _report(tmp_path / 'runs', out)
   assert proc.returncode == 0, proc.stderr[-2000:]
   table = (tmp_path / 'out' / 'fig2.md').read_text().splitlines()
   assert len(table) == 2 + 3
@@ -95,10 +99,7 @@ def test_parts_of_a_run_merge_by_seed(tmp_path):
   np.testing.assert_array_equal(got_steps, steps[:3])
   np.testing.assert_allclose(got, scores[:3])
   out = tmp_path / 'out' / 'fig2'
-  proc = subprocess.run(
-      [sys.executable, os.path.join(REPO, 'experiments', 'figure2_report.py'),
-       f'--runs={runs}', f'--out={out}'],
-      capture_output=True, text=True, timeout=120, check=False)
+  proc = _report(runs, out)
   assert proc.returncode == 0, proc.stderr[-2000:]
   table = (tmp_path / 'out' / 'fig2.md').read_text()
   assert '| medium | ExBC M=10 | 5 (in 2 programs) | 30,000 |' in table
@@ -108,9 +109,6 @@ def test_parts_of_a_run_merge_by_seed(tmp_path):
   # Two parts holding the same seed are refused.
   _write_eval_csv(str(runs / 'medium_exbc_m10_seeds2-2'), scores[:, 2:3],
                   steps, first_seed=2)
-  proc = subprocess.run(
-      [sys.executable, os.path.join(REPO, 'experiments', 'figure2_report.py'),
-       f'--runs={runs}', f'--out={out}'],
-      capture_output=True, text=True, timeout=120, check=False)
+  proc = _report(runs, out)
   assert proc.returncode != 0
   assert 'overlap in seeds' in proc.stderr
