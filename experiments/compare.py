@@ -112,15 +112,6 @@ def train_pair(method: str, dataset: str) -> int:
   return 0
 
 
-def load_run(run_dir: str):
-  """-> (summary dict, steps (T,), normalised scores (T, S))."""
-  summary, by_step = _read_run(run_dir)
-  steps = np.array(sorted(by_step))
-  seeds = sorted(by_step[steps[0]])
-  scores = np.array([[by_step[s][i] for i in seeds] for s in steps])
-  return summary, steps, scores
-
-
 def _read_run(run_dir: str):
   with open(os.path.join(run_dir, 'summary.json')) as f:
     summary = json.load(f)
@@ -139,8 +130,9 @@ _PER_SEED = ('per_seed_normalized_scores', 'per_seed_return_se',
 
 
 def load_parts(run_dirs: list[str]):
-  """The finished parts of one pair as one run: (summary, steps, scores),
-  seeds in index order; the timing is the mean over the parts' programs."""
+  """The finished parts of one pair (one directory, or the --parts ones) as
+  one run: (summary, steps (T,), normalised scores (T, S)), seeds in index
+  order; the timing is the mean over the parts' programs."""
   loaded = [_read_run(d) for d in run_dirs]
   summaries = [s for s, _ in loaded]
   firsts = [s.get('first_seed', 0) for s in summaries]
@@ -185,7 +177,7 @@ def summarize(summary: dict, scores: np.ndarray) -> dict:
         r_max - r_min)
   timing = summary.get('timing', {})
   return dict(
-      seeds=summary['seeds'], programs=summary.get('programs', 1),
+      seeds=summary['seeds'], programs=summary['programs'],
       steps=summary['steps'],
       final_mean=float(final.mean()),
       final_std=float(final.std(ddof=1)) if final.size > 1 else 0.0,
@@ -212,8 +204,7 @@ def report(pairs, out: str) -> list[dict]:
       print(f'!! {run_name(method, dataset)}: no summary.json in '
             f'{", ".join(missing)}, left out')
       continue
-    summary, steps, scores = (load_run(run_dirs[0]) if len(run_dirs) == 1
-                              else load_parts(run_dirs))
+    summary, steps, scores = load_parts(run_dirs)
     rows.append(dict(method=method, dataset=summary['dataset'],
                      **summarize(summary, scores)))
     curves.setdefault(summary['dataset'], []).append((method, steps, scores))

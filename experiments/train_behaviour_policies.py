@@ -712,11 +712,9 @@ def main(argv):
   else:
     staging = tempfile.mkdtemp(prefix='.training-', dir=task_dir)
   t0 = time.perf_counter()
-
-  def on_saved(checkpoint, segment_step):
-    if progress is not None:
-      progress.record(checkpoint, segment_step, time.perf_counter() - t0)
-
+  on_saved = None if progress is None else (
+      lambda c, segment_step: progress.record(c, segment_step,
+                                              time.perf_counter() - t0))
   recorder = CheckpointRecorder(
       staging, width=max(2, len(str(hp['num_evals'] - 2))),
       activation=ACTIVATION[trainer],
@@ -724,7 +722,6 @@ def main(argv):
       t0=t0, time_limit_s=_TRAIN_TIME_LIMIT.value, previous=previous,
       step_offset=previous[-1].env_steps if previous else 0,
       on_saved=on_saved)
-  stopped_early = False
   if len(previous) < total:
     if progress is not None:
       brax_save_dir = progress.start_segment(segment_seed,
@@ -734,7 +731,6 @@ def main(argv):
                         staging, brax_save_dir, brax_restore)
     except TrainingTimeUp as stop:
       print(stop, flush=True)
-      stopped_early = True
   train_s = time.perf_counter() - t0
   checkpoints = recorder.checkpoints
   if progress is not None and len(checkpoints) < total:
@@ -742,7 +738,7 @@ def main(argv):
           f'{staging} and run the same command again to continue',
           flush=True)
     sys.exit(3)
-  # The time limit may fire after the last checkpoint: that run is whole.
+  # Not "the time limit fired": it may fire after the last checkpoint.
   stopped_early = len(checkpoints) < total
   if len(checkpoints) < 2:
     raise RuntimeError(f'only {len(checkpoints)} checkpoints were recorded; '
