@@ -28,18 +28,22 @@ steps=$1; shift
 budget=${FIGURE2_SECONDS:-540}
 root=runs/figure2
 mkdir -p "$root"
-pack() { (cd "$root" && tar czf "$OUT/.figure2.tar.gz" log.txt */eval.csv \
-  */metrics.csv */config.json $(ls */summary.json 2>/dev/null) 2>/dev/null \
-  && mv "$OUT/.figure2.tar.gz" "$OUT/figure2.tar.gz"); }
-(while sleep 30; do pack; done) &
-packer=$!
 mps=${FIGURE2_MPS:-0}
 if [[ "$mps" == 1 ]]; then
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
   export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
   mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
-  nvidia-cuda-mps-control -d || exit 1
+  if ! nvidia-cuda-mps-control -d; then
+    echo "gpu_figure2.sh: error: the CUDA MPS daemon did not start; run" \
+      "without FIGURE2_MPS=1 (one RUN after another)" >&2
+    exit 1
+  fi
 fi
+pack() { (cd "$root" && tar czf "$OUT/.figure2.tar.gz" log.txt */eval.csv \
+  */metrics.csv */config.json $(ls */summary.json 2>/dev/null) 2>/dev/null \
+  && mv "$OUT/.figure2.tar.gz" "$OUT/figure2.tar.gz"); }
+(while sleep 30; do pack; done) &
+packer=$!
 # One run: trains, then leaves its exit status in $root/NAME.status.
 train_one() {
   local name=$1; shift

@@ -75,3 +75,25 @@ def test_figure2_parts_run_at_once_and_merge(tmp_path):
       check=False)
   assert again.returncode == 0
   assert 'umaze_exbc_m2_seeds0-0: finished earlier' in again.stdout
+
+
+def test_figure2_without_an_mps_daemon_is_one_clear_error(tmp_path):
+  (tmp_path / 'experiments').mkdir()
+  shutil.copy(os.path.join(REPO, 'experiments', 'gpu_figure2.sh'),
+              tmp_path / 'experiments')
+  (tmp_path / 'experiments' / 'device_setup.sh').write_text('true\n')
+  bin_dir = tmp_path / 'bin'
+  bin_dir.mkdir()
+  _stub(bin_dir / 'nvidia-cuda-mps-control', 'exit 1\n')
+  (tmp_path / 'out').mkdir()
+  proc = subprocess.run(
+      ['bash', 'experiments/gpu_figure2.sh', '1000', 'umaze:exbc:2@0-0'],
+      cwd=tmp_path, capture_output=True, text=True, timeout=60, check=False,
+      env=dict(os.environ, PATH=f'{bin_dir}:{os.environ["PATH"]}',
+               OUT=str(tmp_path / 'out'), FIGURE2_MPS='1'))
+  assert proc.returncode == 1
+  assert proc.stderr.strip().splitlines()[-1] == (
+      'gpu_figure2.sh: error: the CUDA MPS daemon did not start; run without '
+      'FIGURE2_MPS=1 (one RUN after another)')
+  # No run was started.
+  assert not list((tmp_path / 'runs' / 'figure2').iterdir())
