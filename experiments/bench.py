@@ -81,9 +81,9 @@ _DEVICES = flags.DEFINE_list('devices', ['1'], 'Local device counts to split '
                              'the seeds over (each must divide every seed '
                              'count), e.g. 1,2,4,8 for the scaling table.')
 _TRAIN = flags.DEFINE_bool('train', True, 'Time training (the --config rows).')
-_PER_ARRAY_ADAM = flags.DEFINE_bool(
-    'per_array_adam', False, 'A/B switch: build the algorithms with optax.adam '
-    'per parameter array, the layout before common.adam ravelled them.')
+_RAVELED_ADAM = flags.DEFINE_bool(
+    'raveled_adam', False, 'A/B switch: build the algorithms with Adam over '
+    'raveled parameters (common.raveled_adam), the default of STATE_FORMAT 2.')
 
 
 def parse_config(spec: str):
@@ -235,11 +235,10 @@ def main(argv):
     if precision not in PRECISIONS:
       raise app.UsageError(f'--precisions: {precision!r} is not one of '
                            f'{", ".join(PRECISIONS)}')
-  if _PER_ARRAY_ADAM.value:
+  if _RAVELED_ADAM.value:
     # Every algorithm's make() builds its optimisers through common.adam.
-    import optax  # pylint: disable=g-import-not-at-top
     from imexbc_jax.algos import common  # pylint: disable=g-import-not-at-top
-    common.adam = optax.adam
+    common.adam = common.raveled_adam
   obs_dim, act_dim = TASK_SIZES[_TASK.value]
   dataset = synthetic_dataset(_DATASET_SIZE.value, obs_dim, act_dim)
   device = jax.devices()[0].device_kind
@@ -261,7 +260,7 @@ def main(argv):
                               act_dim, _CHUNK_STEPS.value, _CHUNKS.value,
                               unroll, devices)
           row = dict(config=spec, seeds=num_seeds, precision=precision,
-                     per_array_adam=_PER_ARRAY_ADAM.value,
+                     raveled_adam=_RAVELED_ADAM.value,
                      unroll=unroll, devices=devices, task=_TASK.value,
                      batch_size=config.batch_size,
                      ensemble_size=config.ensemble_size,

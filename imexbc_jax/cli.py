@@ -40,8 +40,8 @@ ALGO_FLAGS = ('ensemble_size', 'topk', 'lambda_', 'gamma', 'batch_size',
               'hidden_dims', 'actor_lr', 'critic_lr', 'disc_lr', 'alpha_lr',
               'tau', 'q_grad_penalty', 'lipschitz', 'disc_gp_weight',
               'disc_weight_clip', 'init_alpha', 'mis_heads', 'dice_alpha',
-              'value_lr', 'max_weight_exponent', 'eta', 'cql_alpha',
-              'cql_n_actions', 'bc_warmup_steps', 'expectile',
+              'value_lr', 'max_weight_exponent', 'value_loss_form', 'eta',
+              'cql_alpha', 'cql_n_actions', 'bc_warmup_steps', 'expectile',
               'awr_temperature', 'max_adv_weight', 'bc_alpha', 'policy_noise',
               'noise_clip', 'policy_delay')
 
@@ -134,6 +134,10 @@ flags.DEFINE_float('value_lr', None, 'ExBC and IQL: learning rate of the '
                    'value network(s) V(s).')
 flags.DEFINE_float('max_weight_exponent', None, 'ExBC: cap of A/alpha - 1 in '
                    'the MIS weights.')
+flags.DEFINE_enum('value_loss_form', None, ['derived', 'printed'],
+                  'ExBC: eq. 15 with alpha in front of f_* as eq. 12 derives '
+                  'it (weights average 1), or as printed (they average '
+                  'alpha; the Figure-2 runs before 2026-12-16).')
 flags.DEFINE_float('eta', None, 'EDAC: weight of the ensemble gradient '
                    'diversity term.')
 flags.DEFINE_float('cql_alpha', None, 'CQL: weight of the logsumexp '
@@ -382,7 +386,14 @@ def _prepare_workdir(run, identity: dict) -> bool:
   # Workdirs written before --first_seed existed trained seeds from 0.
   if isinstance(previous.get('run'), dict):
     previous['run'].setdefault('first_seed', 0)
-  difference = _first_difference(previous, json.loads(json.dumps(identity)))
+  # The train-state layout first: when it differs, no other setting can make
+  # the checkpoints restorable.
+  if previous.get('state_format') != identity['state_format']:
+    difference = ('state_format', previous.get('state_format'),
+                  identity['state_format'])
+  else:
+    difference = _first_difference(previous,
+                                   json.loads(json.dumps(identity)))
   if difference:
     name, old, new = difference
     if name == 'state_format':

@@ -180,24 +180,41 @@ def mis_advantages(r_t: jax.Array, done_t: jax.Array, v_t: jax.Array,
   return r_t[None] + gamma * (1.0 - done_t[None]) * v_tp1 - v_t
 
 
+# How eq. 15's conjugate term is weighted (BUILD_NOTES, "ExBC").
+VALUE_LOSS_FORMS = ('derived', 'printed')
+
+
 def exbc_value_loss(advantages: jax.Array, v_init: jax.Array, alpha: float,
                     gamma: float,
-                    max_exponent: float = DEFAULT_MAX_EXPONENT) -> jax.Array:
+                    max_exponent: float = DEFAULT_MAX_EXPONENT,
+                    form: str = 'derived') -> jax.Array:
   """Eq. 15 with beta_k = 1/M, minimised over the value heads V_k:
 
-  E_D[sum_k beta_k f_*(A_k/alpha)] + (1 - gamma) sum_k beta_k E_mu0[V_k(s0)].
+  derived: E_D[sum_k beta_k alpha f_*(A_k/alpha)]
+           + (1 - gamma) sum_k beta_k E_mu0[V_k(s0)]
+  printed: the same without the alpha in front of f_*.
+
+  Eq. 12 at omega = (f')^{-1}(A/alpha) (eq. 14) gives alpha f_*(A/alpha), and
+  with it the minimiser has E_D[w] = 1, as a density ratio must. Eq. 15 as
+  printed drops that alpha; its minimiser is the same heads shifted by a
+  constant, whose weights are alpha times as large (E_D[w] = alpha).
 
   Args:
     advantages: (M, B) advantages of a dataset batch (gradient flows into V).
     v_init: (M, B0) the heads at initial states s0 ~ mu_0.
     alpha: the f-divergence weight.
     gamma: discount.
+    max_exponent: cap of A/alpha - 1 (see ``kl_conjugate``).
+    form: 'derived' or 'printed'.
   Returns:
     scalar.
   """
   chex.assert_rank([advantages, v_init], 2)
+  if form not in VALUE_LOSS_FORMS:
+    raise ValueError(f'form must be one of {VALUE_LOSS_FORMS}, got {form!r}')
   conjugate = kl_conjugate(advantages / alpha, max_exponent).mean(axis=0)
-  return conjugate.mean() + (1.0 - gamma) * v_init.mean(axis=1).mean()
+  scale = alpha if form == 'derived' else 1.0
+  return scale * conjugate.mean() + (1.0 - gamma) * v_init.mean(axis=1).mean()
 
 
 def exbc_policy_loss(log_pi: jax.Array, q_policy: jax.Array,

@@ -81,8 +81,9 @@ def test_algorithm_fits_the_shared_loop(name):
       np.asarray(actions), np.asarray(act(algorithm.actor_params(states), obs)))
 
 
-def test_every_algorithm_uses_the_raveled_adam():
-  # One Adam state per optimiser, over one vector: count, mu, nu.
+def test_every_algorithm_uses_per_array_adam():
+  # Per-array Adam states (STATE_FORMAT 3): mu mirrors the parameter tree,
+  # where raveled Adam has one vector.
   from imexbc_jax.algos import common  # pylint: disable=g-import-not-at-top
   for name in NAMES:
     module = algos.get(name)
@@ -92,9 +93,9 @@ def test_every_algorithm_uses_the_raveled_adam():
                   if f.endswith('opt_state')]
     assert opt_states, name
     for opt_state in opt_states:
-      mu = opt_state[0].mu
-      assert isinstance(mu, jax.ShapeDtypeStruct) and mu.ndim == 1, name
-  assert common.STATE_FORMAT == 2
+      leaves = jax.tree.leaves(opt_state[0].mu)
+      assert not (len(leaves) == 1 and leaves[0].ndim == 1), name
+  assert common.STATE_FORMAT == 3
 
 
 def test_raveled_adam_matches_per_array_adam():
@@ -104,7 +105,8 @@ def test_raveled_adam_matches_per_array_adam():
   params = {'w': jnp.asarray(rng.normal(size=(4, 3)), jnp.float32),
             'b': jnp.asarray(rng.normal(size=3), jnp.float32),
             'log_alpha': jnp.asarray(0.2, jnp.float32)}
-  reference, raveled = optax.adam(1e-2, b1=0.5), common.adam(1e-2, b1=0.5)
+  reference, raveled = common.adam(1e-2, b1=0.5), common.raveled_adam(
+      1e-2, b1=0.5)
   ref_params, ref_state = params, reference.init(params)
   new_params, new_state = params, raveled.init(params)
   for _ in range(5):

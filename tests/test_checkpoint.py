@@ -145,6 +145,9 @@ def test_resume_refuses_another_config_or_dataset(tmp_path, data_file,
   shutil.copytree(workdir, older)
   config = json.loads((older / 'config.json').read_text())
   del config['identity']['state_format']
+  # A setting that sorts before state_format differs too: the layout is
+  # still what the error names, as no setting would make it restorable.
+  config['identity']['matmul_precision'] = 'float32'
   (older / 'config.json').write_text(json.dumps(config))
   refused = _run([f'--dataset={data_file}', '--env=maze2d-umaze', *TINY,
                   f'--workdir={older}', '--steps=60'], cwd)
@@ -299,14 +302,13 @@ def test_full_disk_is_refused_before_training(tmp_path, monkeypatch):
 
 
 def test_restore_of_another_state_layout_is_one_clear_error(tmp_path):
-  # A checkpoint of per-array Adam states (STATE_FORMAT 1) against today's
-  # raveled ones: one line, not orbax's tree listing.
-  import optax  # pylint: disable=g-import-not-at-top
+  # A checkpoint of raveled Adam states (STATE_FORMAT 2) against today's
+  # per-array ones: one line, not orbax's tree listing.
   from imexbc_jax.algos import common  # pylint: disable=g-import-not-at-top
   params = {'w': np.ones((3, 2), np.float32), 'b': np.zeros(2, np.float32)}
   ckpt = checkpoint.Checkpointer(str(tmp_path))
-  ckpt.save(7, {'params': params, 'opt': optax.adam(1e-3).init(params)},
-            {'step': 7})
+  ckpt.save(7, {'params': params,
+                'opt': common.raveled_adam(1e-3).init(params)}, {'step': 7})
   ckpt.close()
   ckpt = checkpoint.Checkpointer(str(tmp_path))
   like = {'params': params, 'opt': common.adam(1e-3).init(params)}

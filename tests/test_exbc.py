@@ -61,16 +61,65 @@ def test_kl_conjugate_is_exp_then_linear_with_the_capped_weight_as_slope():
                              rtol=1e-5)
 
 
+@pytest.mark.parametrize('form', ['derived', 'printed'])
 @pytest.mark.parametrize('m', [1, 4, 10])
-def test_value_loss_eq15(m):
+def test_value_loss_eq15(m, form):
   adv = (RNG.normal(size=(m, B)) * 3).astype(np.float32)
   v0 = RNG.normal(size=(m, 32)).astype(np.float32)
   alpha, gamma = 0.3, 0.99
   beta = 1.0 / m
-  expected = np.mean(sum(beta * np_conjugate(adv[i] / alpha) for i in range(m)))
+  # Eq. 12 at the optimal omega gives alpha f_*(A/alpha); eq. 15 as printed
+  # has no alpha.
+  scale = alpha if form == 'derived' else 1.0
+  expected = np.mean(sum(beta * scale * np_conjugate(adv[i] / alpha)
+                         for i in range(m)))
   expected += (1 - gamma) * sum(beta * v0[i].mean() for i in range(m))
-  out = losses.exbc_value_loss(jnp.asarray(adv), jnp.asarray(v0), alpha, gamma)
+  out = losses.exbc_value_loss(jnp.asarray(adv), jnp.asarray(v0), alpha, gamma,
+                               form=form)
   np.testing.assert_allclose(out, expected, rtol=1e-4)
+
+
+@pytest.mark.parametrize('form,mean_weight', [('derived', 1.0),
+                                              ('printed', 0.1)])
+def test_value_loss_minimum_puts_the_mean_weight_at(form, mean_weight):
+  # Shifting every head by c moves each advantage by -(1 - gamma) c (no
+  # terminals), so along c the loss is minimal where E_D[w] = 1 (the density
+  # ratio of eq. 12) for the derived form, and E_D[w] = alpha as printed.
+  alpha, gamma, m = 0.1, 0.99, 3
+  # Small advantages: no weight reaches the cap, so w is exp(A/alpha - 1).
+  r = RNG.uniform(0, 0.2, size=B).astype(np.float32)
+  v_t = RNG.normal(size=(m, B)).astype(np.float32) * 0.05
+  v_tp1 = RNG.normal(size=(m, B)).astype(np.float32) * 0.05
+  v_init = RNG.normal(size=(m, 32)).astype(np.float32)
+  dones = np.zeros(B, np.float32)
+
+  def advantages(c):
+    return losses.mis_advantages(r, dones, v_t + c, v_tp1 + c, gamma)
+
+  def loss(c):
+    return losses.exbc_value_loss(advantages(c), v_init + c, alpha, gamma,
+                                  form=form)
+
+  w0 = np.asarray(losses.mis_weights(advantages(0.0), alpha)).mean()
+  # The shift at which the weights average mean_weight, in closed form.
+  c = alpha / (1 - gamma) * np.log(w0 / mean_weight)
+  mean_w = np.asarray(losses.mis_weights(advantages(c), alpha)).mean()
+  np.testing.assert_allclose(mean_w, mean_weight, rtol=1e-3)
+  slope = float(jax.grad(loss)(jnp.float32(c)))
+  # The slope along c is (1 - gamma) (1 - E[w] / mean_weight).
+  assert abs(slope) < 1e-4, slope
+  # And not at the other form's minimum.
+  other = 0.1 if mean_weight == 1.0 else 1.0
+  c_other = alpha / (1 - gamma) * np.log(w0 / other)
+  assert abs(float(jax.grad(loss)(jnp.float32(c_other)))) > 1e-3
+
+
+def test_value_loss_form_is_validated():
+  with pytest.raises(ValueError, match='form'):
+    losses.exbc_value_loss(jnp.zeros((1, 4)), jnp.zeros((1, 2)), 0.1, 0.99,
+                           form='other')
+  with pytest.raises(ValueError, match='value_loss_form'):
+    exbc.make(exbc.ExBCConfig(value_loss_form='other'), 4, 2)
 
 
 def test_advantages():

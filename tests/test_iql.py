@@ -124,8 +124,7 @@ def reference(state, data):
   critic = networks.StateActionScalar(config.hidden_dims)
   value = networks.StateScalar(config.hidden_dims)
   actor = networks.TanhGaussianActor(config.hidden_dims, ACT)
-  # common.adam: the raveled Adam every algorithm uses (tested against
-  # optax.adam in test_algos_registry).
+  # common.adam: the Adam every algorithm uses.
   adam = common.adam(3e-4)
   batch = common.sample_batch(data, jax.random.split(state.key)[1], 64)
   s, a, s2 = batch.observations, batch.actions, batch.next_observations

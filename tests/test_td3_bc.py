@@ -147,8 +147,7 @@ def reference(state, data):
   tau = SMALL.tau
   actor = networks.MLP(SMALL.hidden_dims, ACT)
   critic = networks.StateActionScalar(SMALL.hidden_dims)
-  # common.adam: the raveled Adam every algorithm uses (tested against
-  # optax.adam in test_algos_registry).
+  # common.adam: the Adam every algorithm uses.
   adam = common.adam(3e-4)
   _, k_batch, k_noise = jax.random.split(state.key, 3)
   batch = common.sample_batch(data, k_batch, 64)

@@ -155,23 +155,29 @@ def sample_batch(dataset: Dataset, key: jax.Array, batch_size: int) -> Transitio
 
 
 def adam(learning_rate: float, **kwargs) -> optax.GradientTransformation:
-  """``optax.adam`` applied to the parameters raveled into one vector.
+  """The optimiser of every algorithm: ``optax.adam``, one state per array.
 
-  Adam is elementwise, so this is per-array Adam's arithmetic; only the
-  vectorisation differs, which moves a few results by one float32 rounding
-  step (tested). One vector takes a few fused kernels per step instead of a
-  few per parameter array, which counts for the small arrays of these
-  networks: the quickstart ImBC gained 4-31% updates/s in 5 paired runs on
-  the 2-core CPU (BUILD_NOTES). The optimiser state is laid out
-  differently, hence ``STATE_FORMAT``.
+  ``raveled_adam`` was the default for one version (STATE_FORMAT 2). On an
+  H200 it cost 7% of the 10-seed ImBC update (596 against 641 updates/s per
+  seed, both in one call) for 4% at one seed, so per-array Adam is back
+  (BUILD_NOTES, "Adam over raveled parameters").
   """
+  return optax.adam(learning_rate, **kwargs)
+
+
+def raveled_adam(learning_rate: float,
+                 **kwargs) -> optax.GradientTransformation:
+  """``optax.adam`` over the parameters raveled into one vector (the A/B of
+  ``bench.py --raveled_adam``): the same elementwise arithmetic, vectorised
+  differently, which moves a few results by one float32 rounding step."""
   return optax.flatten(optax.adam(learning_rate, **kwargs))
 
 
 # Version of the train-state layout in checkpoints, part of a run's identity:
-# 2 = Adam states over raveled parameters (``adam``); 1 (unrecorded) = per
-# array. A checkpoint of another layout cannot be restored.
-STATE_FORMAT = 2
+# 3 = per-array Adam states (``adam``, the layout of 1 again); 2 = raveled
+# (``raveled_adam``); 1 (unrecorded) = per array. A checkpoint of another
+# layout cannot be restored.
+STATE_FORMAT = 3
 
 
 def optimizer_step(optimizer: optax.GradientTransformation, grads, opt_state,

@@ -43,6 +43,9 @@ class ExBCConfig:
   mis_heads: int = 10
   # alpha of eq. 9: the strength of the f-divergence (KL) constraint.
   dice_alpha: float = 0.1
+  # Eq. 15 with alpha in front of f_* as eq. 12 derives it ('derived',
+  # E_D[w] = 1) or as printed ('printed', E_D[w] = alpha); BUILD_NOTES.
+  value_loss_form: str = 'derived'
   # w_k = exp(min(A_k/alpha - 1, max_weight_exponent)): w_k <= e^5 ~ 148.
   max_weight_exponent: float = losses.DEFAULT_MAX_EXPONENT
   actor_lr: float = 3e-4
@@ -65,6 +68,10 @@ class ExBCConfig:
     common.validate_shared(self, 'lambda_', 'gamma')
     if self.dice_alpha <= 0:
       raise ValueError(f'dice_alpha must be > 0, got {self.dice_alpha}')
+    if self.value_loss_form not in losses.VALUE_LOSS_FORMS:
+      raise ValueError(f'value_loss_form must be one of '
+                       f'{", ".join(losses.VALUE_LOSS_FORMS)}, got '
+                       f'{self.value_loss_form!r}')
     common.validate_shared(self, 'batch_size', 'tau', 'init_alpha',
                            'hidden_dims')
     return self
@@ -133,7 +140,8 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
     adv = losses.mis_advantages(batch.rewards, batch.dones, v_t, v_tp1,
                                 config.gamma)
     loss = losses.exbc_value_loss(adv, v_init, config.dice_alpha, config.gamma,
-                                  config.max_weight_exponent)
+                                  config.max_weight_exponent,
+                                  config.value_loss_form)
     return loss, (adv, dict(value_loss=loss, v_init_mean=v_init.mean(),
                             advantage_mean=adv.mean(),
                             advantage_head_std=adv.std(axis=0).mean()))
