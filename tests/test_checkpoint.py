@@ -318,3 +318,31 @@ def test_restore_of_another_state_layout_is_one_clear_error(tmp_path):
   message = str(error.value)
   assert 'step 7' in message and 'another layout' in message
   assert '\n' not in message
+
+
+def test_maze_rollout_cells_reports_every_reset_cell(straight_run):
+  # experiments/maze_rollout_cells.py on a finished run: one line per reset
+  # cell, each ending in an open cell, and the mean of the printed returns.
+  import os  # pylint: disable=g-import-not-at-top
+  import re  # pylint: disable=g-import-not-at-top
+  import subprocess  # pylint: disable=g-import-not-at-top
+  import sys  # pylint: disable=g-import-not-at-top
+  from imexbc_jax.envs import maze2d  # pylint: disable=g-import-not-at-top
+  cwd, workdir = straight_run
+  script = os.path.join(os.path.dirname(__file__), '..', 'experiments',
+                        'maze_rollout_cells.py')
+  result = subprocess.run(
+      [sys.executable, script, f'--workdir={workdir}', '--maze=umaze',
+       '--seed=1'], cwd=cwd, env=cli_helpers.subprocess_env(cwd),
+      capture_output=True, text=True, timeout=600)
+  assert result.returncode == 0, result.stderr[-3000:]
+  rows = re.findall(r'start \((\d+), (\d+)\): return +([\d.]+), ends in '
+                    r'\((\d+), (\d+)\)', result.stdout)
+  cells = maze2d.reset_cells('umaze')
+  assert [(int(i), int(j)) for i, j, *_ in rows] == [tuple(c) for c in cells]
+  layout = maze2d.parse_layout('umaze')
+  for *_, ret, i, j in rows:
+    assert layout[int(i), int(j)] != maze2d.WALL
+    assert 0.0 <= float(ret) <= 300.0
+  mean = np.mean([float(r[2]) for r in rows])
+  assert f'mean return {mean:.1f} over {len(cells)} starts' in result.stdout
