@@ -196,8 +196,9 @@ def exbc_value_loss(advantages: jax.Array, v_init: jax.Array, alpha: float,
 
   Eq. 12 at omega = (f')^{-1}(A/alpha) (eq. 14) gives alpha f_*(A/alpha), and
   with it the minimiser has E_D[w] = 1, as a density ratio must. Eq. 15 as
-  printed drops that alpha; its minimiser is the same heads shifted by a
-  constant, whose weights are alpha times as large (E_D[w] = alpha).
+  printed drops that alpha; without terminals and below the cap, its
+  minimiser is the same heads shifted by a constant, whose weights are alpha
+  times the derived ones (E_D[w] = alpha).
 
   Args:
     advantages: (M, B) advantages of a dataset batch (gradient flows into V).
