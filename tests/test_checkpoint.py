@@ -346,3 +346,11 @@ def test_maze_rollout_cells_reports_every_reset_cell(straight_run):
     assert 0.0 <= float(ret) <= 300.0
   mean = np.mean([float(r[2]) for r in rows])
   assert f'mean return {mean:.1f} over {len(cells)} starts' in result.stdout
+  # A run of another maze: one error line, non-zero exit, no rollouts.
+  wrong = subprocess.run(
+      [sys.executable, script, f'--workdir={workdir}', '--maze=medium'],
+      cwd=cwd, env=cli_helpers.subprocess_env(cwd), capture_output=True,
+      text=True, timeout=600)
+  assert wrong.returncode == 1 and 'start (' not in wrong.stdout
+  errors = [l for l in wrong.stderr.splitlines() if 'error:' in l]
+  assert len(errors) == 1 and 'maze2d-umaze' in errors[0], wrong.stderr
