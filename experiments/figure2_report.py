@@ -10,7 +10,9 @@ A run trained in parts (``--first_seed``; directories MAZE_ALGO[_mM]_seedsA-B,
 as gpu_figure2.sh names them) is merged by seed into one row, over the steps
 that every part evaluated.
 
-Columns: the final score (mean and standard deviation across seeds), the
+Columns: the seeds (with their indices where only some parts of a split run
+exist), the episodes per seed in each evaluation, the final score (mean and
+standard deviation across seeds), the
 mean over all evaluations of the across-seed mean and of the across-seed
 standard deviation (Figure 2's variance comparison), and the mean of the last
 five evaluations.
@@ -65,9 +67,35 @@ def run_name(directory_name: str) -> str:
   return _PART.sub('', directory_name)
 
 
-def merge_parts(run_dirs, up_to: int | None = None):
+def eval_episodes(run_dirs) -> list[int]:
+  """The distinct episode counts per seed per evaluation in the runs' eval.csv
+  (the medium runs use 500, the umaze runs 1000)."""
+  counts = set()
+  for run_dir in run_dirs:
+    with open(os.path.join(run_dir, 'eval.csv')) as f:
+      counts.update(int(row['episodes']) for row in csv.DictReader(f))
+  return sorted(counts)
+
+
+def seeds_text(seed_ids, parts: int, split: bool) -> str:
+  """'5', '10 (in 2 programs)', or '5 (seeds 0-4)' for a run of which only
+  some parts exist (split: its directories name their seeds)."""
+  seed_ids = sorted(int(i) for i in seed_ids)
+  text = str(len(seed_ids))
+  if parts > 1:
+    return text + f' (in {parts} programs)'
+  if split or seed_ids != list(range(len(seed_ids))):
+    contiguous = seed_ids == list(range(seed_ids[0], seed_ids[-1] + 1))
+    listed = (f'{seed_ids[0]}-{seed_ids[-1]}' if contiguous
+              else ','.join(map(str, seed_ids)))
+    return text + f' (seeds {listed})'
+  return text
+
+
+def merge_parts(run_dirs, up_to: int | None = None, with_seeds=False):
   """The parts of one run -> (steps, scores (T, S)) over the steps every part
-  evaluated, seeds in index order. Overlapping seeds are an error."""
+  evaluated, seeds in index order (and the seed indices, with_seeds).
+  Overlapping seeds are an error."""
   loaded = [load_seed_scores(d, up_to) for d in run_dirs]
   common = sorted(set.intersection(*(set(s.tolist()) for s, _, _ in loaded)))
   if not common:
@@ -79,7 +107,10 @@ def merge_parts(run_dirs, up_to: int | None = None):
                      f'{sorted(seeds.tolist())}')
   columns = np.concatenate(
       [scores[np.isin(steps, common)] for steps, _, scores in loaded], axis=1)
-  return np.array(common), columns[:, np.argsort(seeds)]
+  order = np.argsort(seeds)
+  if with_seeds:
+    return np.array(common), columns[:, order], seeds[order]
+  return np.array(common), columns[:, order]
 
 
 def summarize(steps, scores) -> dict:
@@ -94,12 +125,20 @@ def summarize(steps, scores) -> dict:
 
 
 def label(name: str) -> tuple[str, str]:
-  """'umaze_exbc_m10' -> ('umaze', 'ExBC M=10')."""
+  """'umaze_exbc_m10' -> ('umaze', 'ExBC M=10'); a trailing '_printed' marks
+  a run with the value loss of eq. 15 as printed (--value_loss_form=printed,
+  which every ExBC run before that flag used): 'ExBC M=10, printed eq. 15'."""
   parts = name.split('_')
   maze, algo = parts[0], parts[1]
   text = {'exbc': 'ExBC', 'imbc': 'ImBC'}.get(algo, algo)
-  if len(parts) > 2:
-    text += f' M={parts[2][1:]}'
+  rest = parts[2:]
+  if rest and rest[0].startswith('m') and rest[0][1:].isdigit():
+    text += f' M={rest.pop(0)[1:]}'
+  if rest == ['printed']:
+    text += ', printed eq. 15'
+  elif rest:
+    raise ValueError(f'{name}: cannot read the run name (MAZE_ALGO[_mM]'
+                     f'[_printed][_seedsA-B])')
   return maze, text
 
 
@@ -113,13 +152,20 @@ def main(argv):
   for run_dir in runs:
     groups.setdefault(run_name(os.path.basename(run_dir)), []).append(run_dir)
   rows, curves = [], {}
-  for name, run_dirs in groups.items():
-    maze, method = label(name)
+  def order(name):  # M in numeric order (1, 10, 20), not as text
+    return [(0, int(t[1:]), '') if t[:1] == 'm' and t[1:].isdigit()
+            else (1, 0, t) for t in name.split('_')]
+  for name, run_dirs in sorted(groups.items(), key=lambda kv: order(kv[0])):
     try:
-      steps, scores = merge_parts(run_dirs, _UP_TO.value)
+      maze, method = label(name)
+      steps, scores, seed_ids = merge_parts(run_dirs, _UP_TO.value,
+                                            with_seeds=True)
     except ValueError as e:
       raise app.UsageError(str(e)) from None
+    split = any(_PART.search(os.path.basename(d)) for d in run_dirs)
     rows.append(dict(maze=maze, method=method, run=name, parts=len(run_dirs),
+                     seeds_text=seeds_text(seed_ids, len(run_dirs), split),
+                     episodes='/'.join(map(str, eval_episodes(run_dirs))),
                      **summarize(steps, scores)))
     curves.setdefault(maze, []).append((method, steps, scores))
 
@@ -128,14 +174,14 @@ def main(argv):
     writer = csv.DictWriter(f, fieldnames=list(rows[0]))
     writer.writeheader()
     writer.writerows(rows)
-  lines = ['| maze | method | seeds | steps | final (mean ± std) | '
-           'mean over training | across-seed std over training | '
-           'last 5 evals |', '|' + ' --- |' * 8]
+  lines = ['| maze | method | seeds | steps | episodes per eval | '
+           'final (mean ± std) | mean over training | '
+           'across-seed std over training | last 5 evals |',
+           '|' + ' --- |' * 9]
   for r in rows:
     lines.append(
-        f"| {r['maze']} | {r['method']} | {r['seeds']}"
-        + (f" (in {r['parts']} programs)" if r['parts'] > 1 else '')
-        + f" | {r['last_step']:,} |"
+        f"| {r['maze']} | {r['method']} | {r['seeds_text']}"
+        f" | {r['last_step']:,} | {r['episodes']} |"
         f" {r['final_mean']:.1f} ± {r['final_std']:.1f} |"
         f" {r['training_mean']:.1f} | {r['training_std']:.1f} |"
         f" {r['last5_mean']:.1f} |")
@@ -152,10 +198,9 @@ def main(argv):
   for ax, (maze, entries) in zip(axes[0], sorted(curves.items())):
     for method, steps, scores in entries:
       centre, spread = scores.mean(axis=1), scores.std(axis=1)
-      ax.plot(steps, centre, label=method)
+      ax.plot(steps, centre, label=f'{method} ({scores.shape[1]} seeds)')
       ax.fill_between(steps, centre - spread, centre + spread, alpha=0.2)
-    ax.set_title(f'maze2d-{maze}-mjx-v1 ({entries[0][2].shape[1]} seeds, '
-                 f'±1 std)')
+    ax.set_title(f'maze2d-{maze}-mjx-v1 (±1 std across seeds)')
     ax.set_xlabel('gradient steps')
     ax.set_ylabel('normalised score')
     ax.legend(fontsize=8)

@@ -12,7 +12,8 @@
 # Runs live in runs/figure2/ (ignored by git, so kept on a warm machine between
 # calls). Each call works for about FIGURE2_SECONDS (default 540) of wall
 # time: the run in progress then checkpoints and stops (--time_limit_seconds,
-# 45 s below what is left, for start-up and the last chunk and checkpoint),
+# FIGURE2_MARGIN s, default 45, below what is left, for the process's start-up
+# before its training loop, and the last chunk and checkpoint),
 # and the same command in the next call resumes it; finished runs are skipped.
 # Every run's summary.json, eval.csv, metrics.csv (the losses and weights per
 # chunk) and config.json, and the log, come back in
@@ -26,6 +27,7 @@ start=$SECONDS
 source experiments/device_setup.sh || exit 1
 steps=$1; shift
 budget=${FIGURE2_SECONDS:-540}
+margin=${FIGURE2_MARGIN:-45}
 root=runs/figure2
 mkdir -p "$root"
 mps=${FIGURE2_MPS:-0}
@@ -74,7 +76,7 @@ for spec in "$@"; do
   flags=(--algo="$algo" --preset=paper --dataset="maze2d-$maze-mjx-v1"
          --seeds="$seeds" --first_seed="$first" --steps="$steps"
          --eval_every=10000 --eval_episodes=1000
-         --workdir="$root/$name" --time_limit_seconds=$(( left - 45 )))
+         --workdir="$root/$name" --time_limit_seconds=$(( left - margin )))
   [[ -n "$heads" ]] && flags+=(--mis_heads="$heads")
   echo "== $name: ${flags[*]} ${FIGURE2_FLAGS:-}" | tee -a "$root/log.txt"
   names+=("$name")

@@ -61,6 +61,8 @@ def test_statistics_match_numpy(tmp_path):
   np.testing.assert_allclose(got_scores, scores[:4])
   assert figure2_report.label('umaze_exbc_m10') == ('umaze', 'ExBC M=10')
   assert figure2_report.label('medium_imbc') == ('medium', 'ImBC')
+  assert figure2_report.label('umaze_exbc_m1_printed') == (
+      'umaze', 'ExBC M=1, printed eq. 15')
 
 
 def test_outputs(tmp_path):
@@ -105,6 +107,16 @@ def test_parts_of_a_run_merge_by_seed(tmp_path):
   assert '| medium | ExBC M=10 | 5 (in 2 programs) | 30,000 |' in table
   np.testing.assert_allclose(
       float(table.split('|')[-5].split('±')[0]), scores[2].mean(), atol=0.06)
+
+  # A run of which only one part exists names its seeds; the episodes per
+  # evaluation come from eval.csv.
+  _write_eval_csv(str(runs / 'medium_imbc_seeds0-1'), scores[:, :2], steps)
+  proc = _report(runs, out)
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  table = (tmp_path / 'out' / 'fig2.md').read_text()
+  assert '| medium | ImBC | 2 (seeds 0-1) | 40,000 | 10 |' in table
+  assert figure2_report.seeds_text([3, 5], 1, split=True) == '2 (seeds 3,5)'
+  assert figure2_report.seeds_text([0, 1, 2], 1, split=False) == '3'
 
   # Two parts holding the same seed are refused.
   _write_eval_csv(str(runs / 'medium_exbc_m10_seeds2-2'), scores[:, 2:3],
