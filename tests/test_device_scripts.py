@@ -39,7 +39,8 @@ def test_figure2_parts_run_at_once_and_merge(tmp_path):
   out.mkdir()
   env = subprocess_env(tmp_path, {
       'PATH': f'{bin_dir}:{os.environ["PATH"]}', 'OUT': str(out),
-      'FIGURE2_MPS': '1', 'FIGURE2_FLAGS': TINY})
+      'FIGURE2_MPS': '1', 'FIGURE2_FLAGS': TINY, 'FIGURE2_SECONDS': '540',
+      'FIGURE2_MARGIN': '30'})
   proc = subprocess.run(
       ['bash', 'experiments/gpu_figure2.sh', '1000', 'umaze:exbc:2@0-0',
        'umaze:exbc:2@1-2'], cwd=tmp_path, env=env, capture_output=True,
@@ -48,6 +49,11 @@ def test_figure2_parts_run_at_once_and_merge(tmp_path):
   # The daemon was started and stopped.
   assert (tmp_path / 'mps.log').read_text().splitlines() == ['args -d',
                                                              'stdin quit']
+  # Each run's time limit is what is left of the call less FIGURE2_MARGIN
+  # (the default, 45, would give at most 495 here).
+  limits = [int(t.split('=')[1]) for t in proc.stdout.split()
+            if t.startswith('--time_limit_seconds=')]
+  assert len(limits) == 2 and all(500 <= t <= 510 for t in limits), limits
   root = tmp_path / 'runs' / 'figure2'
   for name, seeds in (('umaze_exbc_m2_seeds0-0', '--seeds=1 --first_seed=0'),
                       ('umaze_exbc_m2_seeds1-2', '--seeds=2 --first_seed=1')):
