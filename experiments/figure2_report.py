@@ -197,7 +197,10 @@ def main(argv):
                            squeeze=False)
   for ax, (maze, entries) in zip(axes[0], sorted(curves.items())):
     for method, steps, scores in entries:
-      centre, spread = scores.mean(axis=1), scores.std(axis=1)
+      centre = scores.mean(axis=1)
+      # The table's std (ddof=1), so the band matches its numbers.
+      spread = (scores.std(axis=1, ddof=1) if scores.shape[1] > 1
+                else np.zeros(len(steps)))
       ax.plot(steps, centre, label=f'{method} ({scores.shape[1]} seeds)')
       ax.fill_between(steps, centre - spread, centre + spread, alpha=0.2)
     ax.set_title(f'maze2d-{maze}-mjx-v1 (±1 std across seeds)')
