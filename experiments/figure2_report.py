@@ -92,10 +92,10 @@ def seeds_text(seed_ids, parts: int, split: bool) -> str:
   return text
 
 
-def merge_parts(run_dirs, up_to: int | None = None, with_seeds=False):
-  """The parts of one run -> (steps, scores (T, S)) over the steps every part
-  evaluated, seeds in index order (and the seed indices, with_seeds).
-  Overlapping seeds are an error."""
+def merge_parts(run_dirs, up_to: int | None = None):
+  """The parts of one run -> (steps, scores (T, S), seed indices (S,)) over
+  the steps every part evaluated, seeds in index order. Overlapping seeds are
+  an error."""
   loaded = [load_seed_scores(d, up_to) for d in run_dirs]
   common = sorted(set.intersection(*(set(s.tolist()) for s, _, _ in loaded)))
   if not common:
@@ -108,9 +108,7 @@ def merge_parts(run_dirs, up_to: int | None = None, with_seeds=False):
   columns = np.concatenate(
       [scores[np.isin(steps, common)] for steps, _, scores in loaded], axis=1)
   order = np.argsort(seeds)
-  if with_seeds:
-    return np.array(common), columns[:, order], seeds[order]
-  return np.array(common), columns[:, order]
+  return np.array(common), columns[:, order], seeds[order]
 
 
 def summarize(steps, scores) -> dict:
@@ -158,8 +156,7 @@ def main(argv):
   for name, run_dirs in sorted(groups.items(), key=lambda kv: order(kv[0])):
     try:
       maze, method = label(name)
-      steps, scores, seed_ids = merge_parts(run_dirs, _UP_TO.value,
-                                            with_seeds=True)
+      steps, scores, seed_ids = merge_parts(run_dirs, _UP_TO.value)
     except ValueError as e:
       raise app.UsageError(str(e)) from None
     split = any(_PART.search(os.path.basename(d)) for d in run_dirs)

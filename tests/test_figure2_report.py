@@ -95,11 +95,12 @@ def test_parts_of_a_run_merge_by_seed(tmp_path):
                   steps)
   assert (figure2_report.run_name('medium_exbc_m10_seeds3-4')
           == 'medium_exbc_m10')
-  got_steps, got = figure2_report.merge_parts(
+  got_steps, got, got_seeds = figure2_report.merge_parts(
       [str(runs / 'medium_exbc_m10_seeds3-4'),
        str(runs / 'medium_exbc_m10_seeds0-2')])
   np.testing.assert_array_equal(got_steps, steps[:3])
   np.testing.assert_allclose(got, scores[:3])
+  np.testing.assert_array_equal(got_seeds, np.arange(5))
   out = tmp_path / 'out' / 'fig2'
   proc = _report(runs, out)
   assert proc.returncode == 0, proc.stderr[-2000:]
