@@ -60,6 +60,8 @@ def load_seed_scores(run_dir: str, up_to: int | None = None):
 
 
 _PART = re.compile(r'_seeds\d+-\d+$')
+# gpu_figure2.sh's FIGURE2_TAG for a --lambda_ variant, e.g. 'lambda1'.
+_LAMBDA_TAG = re.compile(r'lambda\d+(\.\d+)?')
 
 
 def run_name(directory_name: str) -> str:
@@ -125,18 +127,22 @@ def summarize(steps, scores) -> dict:
 def label(name: str) -> tuple[str, str]:
   """'umaze_exbc_m10' -> ('umaze', 'ExBC M=10'); a trailing '_printed' marks
   a run with the value loss of eq. 15 as printed (--value_loss_form=printed,
-  which every ExBC run before that flag used): 'ExBC M=10, printed eq. 15'."""
+  which every ExBC run before that flag used): 'ExBC M=10, printed eq. 15';
+  '_lambda1' marks a run with --lambda_=1: 'ExBC M=1, lambda=1'."""
   parts = name.split('_')
   maze, algo = parts[0], parts[1]
   text = {'exbc': 'ExBC', 'imbc': 'ImBC'}.get(algo, algo)
   rest = parts[2:]
   if rest and rest[0].startswith('m') and rest[0][1:].isdigit():
     text += f' M={rest.pop(0)[1:]}'
-  if rest == ['printed']:
-    text += ', printed eq. 15'
-  elif rest:
-    raise ValueError(f'{name}: cannot read the run name (MAZE_ALGO[_mM]'
-                     f'[_printed][_seedsA-B])')
+  for tag in rest:
+    if tag == 'printed':
+      text += ', printed eq. 15'
+    elif _LAMBDA_TAG.fullmatch(tag):
+      text += f', lambda={tag[len("lambda"):]}'
+    else:
+      raise ValueError(f'{name}: cannot read the run name (MAZE_ALGO[_mM]'
+                       f'[_printed][_lambdaX][_seedsA-B])')
   return maze, text
 
 

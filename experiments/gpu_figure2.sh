@@ -18,7 +18,10 @@
 # Every run's summary.json, eval.csv, metrics.csv (the losses and weights per
 # chunk) and config.json, and the log, come back in
 # $OUT/figure2.tar.gz (also packed every 30 s). Extra flags for every run can
-# be given in FIGURE2_FLAGS.
+# be given in FIGURE2_FLAGS; FIGURE2_TAG (letters, digits, '.') then names
+# the runs MAZE_ALGO[_mM]_TAG[_seedsA-B], so that a variant (e.g.
+# FIGURE2_TAG=lambda1 with --lambda_=1) never resumes or skips the protocol's
+# run; figure2_report.py labels the tags 'printed' and 'lambdaX'.
 # FIGURE2_MPS=1 starts all the RUNs at once, as separate processes sharing
 # the GPU through CUDA MPS (gpu_concurrency_probe.sh measures whether that
 # beats one program), each with the whole call's time limit.
@@ -26,6 +29,12 @@ set -uo pipefail
 start=$SECONDS
 source experiments/device_setup.sh || exit 1
 steps=$1; shift
+tag=${FIGURE2_TAG:-}
+if [[ -n "$tag" && ! "$tag" =~ ^[A-Za-z0-9.]+$ ]]; then
+  echo "gpu_figure2.sh: error: FIGURE2_TAG='$tag' may hold only letters," \
+    "digits and '.'; e.g. FIGURE2_TAG=lambda1" >&2
+  exit 1
+fi
 budget=${FIGURE2_SECONDS:-540}
 margin=${FIGURE2_MARGIN:-45}
 root=runs/figure2
@@ -60,7 +69,7 @@ for spec in "$@"; do
   part=""
   [[ "$spec" == *@* ]] && part=${spec#*@} && spec=${spec%@*}
   IFS=: read -r maze algo heads <<<"$spec"
-  name="${maze}_${algo}${heads:+_m$heads}${part:+_seeds$part}"
+  name="${maze}_${algo}${heads:+_m$heads}${tag:+_$tag}${part:+_seeds$part}"
   seeds=10 first=0
   if [[ -n "$part" ]]; then
     first=${part%-*}; seeds=$(( ${part#*-} - first + 1 ))

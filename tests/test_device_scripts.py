@@ -103,3 +103,31 @@ def test_figure2_without_an_mps_daemon_is_one_clear_error(tmp_path):
       'FIGURE2_MPS=1 (one RUN after another)')
   # No run was started.
   assert not list((tmp_path / 'runs' / 'figure2').iterdir())
+
+
+def test_figure2_tag_names_the_runs_and_a_bad_tag_is_one_clear_error(
+    tmp_path):
+  (tmp_path / 'experiments').mkdir()
+  shutil.copy(os.path.join(REPO, 'experiments', 'gpu_figure2.sh'),
+              tmp_path / 'experiments')
+  (tmp_path / 'experiments' / 'device_setup.sh').write_text('true\n')
+  (tmp_path / 'out').mkdir()
+  env = dict(os.environ, OUT=str(tmp_path / 'out'), FIGURE2_SECONDS='60')
+  # 60 s leave too little to start a run, so the call only names it.
+  tagged = subprocess.run(
+      ['bash', 'experiments/gpu_figure2.sh', '1000', 'medium:exbc:1@0-4'],
+      cwd=tmp_path, capture_output=True, text=True, timeout=60, check=False,
+      env=dict(env, FIGURE2_TAG='lambda1'))
+  assert '== medium_exbc_m1_lambda1_seeds0-4: not started' in tagged.stdout
+  bad = subprocess.run(
+      ['bash', 'experiments/gpu_figure2.sh', '1000', 'medium:exbc:1'],
+      cwd=tmp_path, capture_output=True, text=True, timeout=60, check=False,
+      env=dict(env, FIGURE2_TAG='lambda 1/x'))
+  assert bad.returncode == 1
+  assert bad.stderr.strip().splitlines() == [
+      "gpu_figure2.sh: error: FIGURE2_TAG='lambda 1/x' may hold only "
+      "letters, digits and '.'; e.g. FIGURE2_TAG=lambda1"]
+  # Neither call made a run directory, and the bad one logged nothing.
+  root = tmp_path / 'runs' / 'figure2'
+  assert not [p for p in root.iterdir() if p.is_dir()]
+  assert 'lambda 1' not in (root / 'log.txt').read_text()

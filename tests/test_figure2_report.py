@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(REPO, 'experiments'))
@@ -63,6 +64,12 @@ def test_statistics_match_numpy(tmp_path):
   assert figure2_report.label('medium_imbc') == ('medium', 'ImBC')
   assert figure2_report.label('umaze_exbc_m1_printed') == (
       'umaze', 'ExBC M=1, printed eq. 15')
+  assert figure2_report.label('medium_exbc_m1_lambda1') == (
+      'medium', 'ExBC M=1, lambda=1')
+  assert figure2_report.label('medium_imbc_lambda0.9') == (
+      'medium', 'ImBC, lambda=0.9')
+  with pytest.raises(ValueError, match='cannot read the run name'):
+    figure2_report.label('medium_exbc_m1_lambda')
 
 
 def test_outputs(tmp_path):
