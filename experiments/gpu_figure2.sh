@@ -27,14 +27,15 @@
 # beats one program), each with the whole call's time limit.
 set -uo pipefail
 start=$SECONDS
-source experiments/device_setup.sh || exit 1
-steps=$1; shift
+# Checked before the set-up, which installs wheels on the device.
 tag=${FIGURE2_TAG:-}
 if [[ -n "$tag" && ! "$tag" =~ ^[A-Za-z0-9.]+$ ]]; then
   echo "gpu_figure2.sh: error: FIGURE2_TAG='$tag' may hold only letters," \
     "digits and '.'; e.g. FIGURE2_TAG=lambda1" >&2
   exit 1
 fi
+source experiments/device_setup.sh || exit 1
+steps=$1; shift
 budget=${FIGURE2_SECONDS:-540}
 margin=${FIGURE2_MARGIN:-45}
 root=runs/figure2
