@@ -69,13 +69,14 @@ def run_name(directory_name: str) -> str:
   return _PART.sub('', directory_name)
 
 
-def eval_episodes(run_dirs) -> list[int]:
+def eval_episodes(run_dirs, up_to: int | None = None) -> list[int]:
   """The distinct episode counts per seed per evaluation in the runs' eval.csv
-  (the medium runs use 500, the umaze runs 1000)."""
+  at steps <= up_to (the medium runs use 500, the umaze runs 1000)."""
   counts = set()
   for run_dir in run_dirs:
     with open(os.path.join(run_dir, 'eval.csv')) as f:
-      counts.update(int(row['episodes']) for row in csv.DictReader(f))
+      counts.update(int(row['episodes']) for row in csv.DictReader(f)
+                    if up_to is None or int(row['step']) <= up_to)
   return sorted(counts)
 
 
@@ -168,7 +169,7 @@ def main(argv):
     split = any(_PART.search(os.path.basename(d)) for d in run_dirs)
     rows.append(dict(maze=maze, method=method, run=name, parts=len(run_dirs),
                      seeds_text=seeds_text(seed_ids, len(run_dirs), split),
-                     episodes='/'.join(map(str, eval_episodes(run_dirs))),
+                     episodes='/'.join(map(str, eval_episodes(run_dirs, _UP_TO.value))),
                      **summarize(steps, scores)))
     curves.setdefault(maze, []).append((method, steps, scores))
 

@@ -132,3 +132,15 @@ def test_parts_of_a_run_merge_by_seed(tmp_path):
   proc = _report(runs, out)
   assert proc.returncode != 0
   assert 'overlap in seeds' in proc.stderr
+
+
+def test_eval_episodes_follow_up_to(tmp_path):
+  run_dir = tmp_path / 'umaze_imbc'
+  _write_eval_csv(str(run_dir), np.zeros((3, 1)), [10_000, 20_000, 30_000])
+  path = run_dir / 'eval.csv'
+  lines = path.read_text().splitlines()
+  # The evaluation at 30k used 500 episodes instead of 10.
+  lines[-1] = lines[-1].rsplit(',', 1)[0] + ',500'
+  path.write_text('\n'.join(lines) + '\n')
+  assert figure2_report.eval_episodes([str(run_dir)]) == [10, 500]
+  assert figure2_report.eval_episodes([str(run_dir)], 20_000) == [10]
