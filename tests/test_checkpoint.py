@@ -320,6 +320,42 @@ def test_restore_of_another_state_layout_is_one_clear_error(tmp_path):
   assert '\n' not in message
 
 
+def test_actor_width_reproduces_the_runs_evaluation(straight_run, tmp_path):
+  # experiments/actor_width.py: with the run's episodes and evaluation key,
+  # the mode's returns are the run's own final evaluation.
+  import json  # pylint: disable=g-import-not-at-top
+  import os  # pylint: disable=g-import-not-at-top
+  import re  # pylint: disable=g-import-not-at-top
+  import subprocess  # pylint: disable=g-import-not-at-top
+  import sys  # pylint: disable=g-import-not-at-top
+  cwd, workdir = straight_run
+  script = os.path.join(os.path.dirname(__file__), '..', 'experiments',
+                        'actor_width.py')
+  result = subprocess.run(
+      [sys.executable, script, f'--workdir={workdir}', '--episodes=3',
+       '--states=500'], cwd=cwd, env=cli_helpers.subprocess_env(cwd),
+      capture_output=True, text=True, timeout=600)
+  assert result.returncode == 0, result.stderr[-3000:]
+  rows = re.findall(r'^\| (\d+) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| '
+                    r'([-\d.]+) \| ([-\d.]+) \|$', result.stdout, re.M)
+  assert [int(r[0]) for r in rows] == [0, 1], result.stdout
+  summary = json.loads((workdir / 'summary.json').read_text())
+  for (_, std, _, flat, mode, sampled), ret in zip(
+      rows, summary['per_seed_returns']):
+    assert float(std) > 0 and 0 <= float(flat) <= 1
+    assert float(mode) == pytest.approx(ret, abs=0.051)
+    assert 0 <= float(sampled) <= 300
+  # No run there: one error line, non-zero exit, no table.
+  missing = subprocess.run(
+      [sys.executable, script, f'--workdir={tmp_path}'], cwd=cwd,
+      env=cli_helpers.subprocess_env(cwd), capture_output=True, text=True,
+      timeout=600)
+  assert missing.returncode == 1 and '| seed |' not in missing.stdout
+  errors = [l for l in missing.stderr.splitlines() if 'error:' in l]
+  assert len(errors) == 1 and 'no run of imexbc-train' in errors[0], (
+      missing.stderr)
+
+
 def test_maze_rollout_cells_reports_every_reset_cell(straight_run):
   # experiments/maze_rollout_cells.py on a finished run: one line per reset
   # cell, each ending in an open cell, and the mean of the printed returns.

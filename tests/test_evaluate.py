@@ -121,6 +121,32 @@ def test_rejects_mismatched_seed_axes(evaluate, params):
     evaluate(bad, KEY)
 
 
+def test_sampling_evaluator_shares_states_and_draws_per_seed():
+  # Maze2D: its evaluator compiles far faster than hopper's.
+  maze = envs.tasks.make_env('maze2d-umaze-dense')  # every step pays
+  shape = (maze.observation_size, maze.action_size)
+  w = 0.5 * jax.random.normal(jax.random.PRNGKey(3), shape)
+  same = {'w': jnp.stack([w, w]), 'b': jnp.zeros((2, maze.action_size))}
+  mode = jax.device_get(
+      envs.make_evaluator(maze, linear_policy, EPISODES, 30)(same, KEY))
+  # A sampler that ignores its key is the deterministic evaluator.
+  keyless = envs.make_sampling_evaluator(
+      maze, lambda p, obs, _: linear_policy(p, obs), EPISODES, 30)
+  np.testing.assert_array_equal(
+      jax.device_get(keyless(same, KEY)).returns, mode.returns)
+
+  def noisy(p, obs, key):
+    return jnp.tanh(obs @ p['w'] + p['b']
+                    + jax.random.normal(key, (obs.shape[0], shape[1])))
+
+  sampled = envs.make_sampling_evaluator(maze, noisy, EPISODES, 30)
+  first = jax.device_get(sampled(same, KEY))
+  # Equal params, but each seed draws its own actions.
+  assert not np.array_equal(first.returns[0], first.returns[1])
+  np.testing.assert_array_equal(jax.device_get(sampled(same, KEY)).returns,
+                                first.returns)
+
+
 @pytest.mark.slow
 def test_random_evaluator_truncates(env):
   # Own compile (another program), hence slow; 5 steps also cut most episodes.

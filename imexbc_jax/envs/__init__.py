@@ -8,6 +8,7 @@ Maze2D module itself is ``imexbc_jax.envs.maze2d``.
 from imexbc_jax.envs.evaluate import EvalResult
 from imexbc_jax.envs.evaluate import make_evaluator
 from imexbc_jax.envs.evaluate import make_random_evaluator
+from imexbc_jax.envs.evaluate import make_sampling_evaluator
 from imexbc_jax.envs.evaluate import summarize
 from imexbc_jax.envs.locomotion import EPISODE_LENGTH
 from imexbc_jax.envs.locomotion import LOCOMOTION_TASKS
@@ -23,6 +24,7 @@ __all__ = (
     'make_env',
     'make_evaluator',
     'make_random_evaluator',
+    'make_sampling_evaluator',
     'normalized_score',
     'reference_returns',
     'summarize',

@@ -95,6 +95,20 @@ def _make_rollout(env, act, episodes: int, max_steps: int):
   return rollout
 
 
+def _over_seeds(rollout):
+  """jit(evaluate(policy_params, key)), S read from the params' seed axis."""
+
+  @jax.jit
+  def evaluate(policy_params, key: jax.Array) -> EvalResult:
+    leading = {x.shape[0] for x in jax.tree.leaves(policy_params)}
+    if len(leading) != 1:
+      raise ValueError(
+          f'policy_params leaves need one common seed axis, got {leading}')
+    return rollout(policy_params, leading.pop(), key)
+
+  return evaluate
+
+
 def make_evaluator(env, policy_apply: PolicyApply, episodes: int,
                    max_steps: int = EPISODE_LENGTH):
   """Makes a jitted evaluator of a deterministic policy over many seeds.
@@ -115,15 +129,30 @@ def make_evaluator(env, policy_apply: PolicyApply, episodes: int,
   rollout = _make_rollout(
       env, lambda params, obs, _: act_seeds(params, obs), episodes, max_steps)
 
-  @jax.jit
-  def evaluate(policy_params, key: jax.Array) -> EvalResult:
-    leading = {x.shape[0] for x in jax.tree.leaves(policy_params)}
-    if len(leading) != 1:
-      raise ValueError(
-          f'policy_params leaves need one common seed axis, got {leading}')
-    return rollout(policy_params, leading.pop(), key)
+  return _over_seeds(rollout)
 
-  return evaluate
+
+def make_sampling_evaluator(env, sample_apply: Callable[[Any, jax.Array,
+                                                         jax.Array], jax.Array],
+                            episodes: int, max_steps: int = EPISODE_LENGTH):
+  """Makes a jitted evaluator of a stochastic policy over many seeds.
+
+  Like ``make_evaluator``, with the same initial states for the same ``key``,
+  but each step's actions are drawn: ``sample_apply(params_one_seed,
+  obs[E, obs_dim], key) -> actions[E, act_dim]`` in [-1, 1], with a key of its
+  own per seed and step.
+
+  Returns:
+    ``evaluate(policy_params, key) -> EvalResult``.
+  """
+  def act(params, obs, key):
+    num_seeds = obs.shape[0]
+    return jax.vmap(sample_apply)(params, obs,
+                                  jax.random.split(key, num_seeds))
+
+  rollout = _make_rollout(env, act, episodes, max_steps)
+
+  return _over_seeds(rollout)
 
 
 def make_random_evaluator(env, episodes: int, max_steps: int = EPISODE_LENGTH):
