@@ -33,7 +33,7 @@ _STATES = flags.DEFINE_integer('states', 20000, 'Dataset states to measure.')
 _EPISODES = flags.DEFINE_integer('episodes', 100, 'MJX episodes per seed.')
 
 # The algorithms whose actor is networks.TanhGaussianActor.
-TANH_GAUSSIAN = ('imbc', 'exbc', 'sac_n', 'edac', 'cql')
+TANH_GAUSSIAN = ('imbc', 'exbc', 'sac_n', 'edac', 'cql', 'iql')
 FLAT_U = float(np.arctanh(0.99))  # d tanh/du = 1 - 0.99^2 < 0.02 beyond
 
 

@@ -320,21 +320,26 @@ def test_restore_of_another_state_layout_is_one_clear_error(tmp_path):
   assert '\n' not in message
 
 
+def _run_experiment(script, args, cwd):
+  """``python experiments/SCRIPT args`` on the CPU in cwd."""
+  import os  # pylint: disable=g-import-not-at-top
+  import subprocess  # pylint: disable=g-import-not-at-top
+  import sys  # pylint: disable=g-import-not-at-top
+  path = os.path.join(os.path.dirname(__file__), '..', 'experiments', script)
+  return subprocess.run([sys.executable, path, *args], cwd=cwd,
+                        env=cli_helpers.subprocess_env(cwd),
+                        capture_output=True, text=True, timeout=600)
+
+
 def test_actor_width_reproduces_the_runs_evaluation(straight_run, tmp_path):
   # experiments/actor_width.py: with the run's episodes and evaluation key,
   # the mode's returns are the run's own final evaluation.
   import json  # pylint: disable=g-import-not-at-top
-  import os  # pylint: disable=g-import-not-at-top
   import re  # pylint: disable=g-import-not-at-top
-  import subprocess  # pylint: disable=g-import-not-at-top
-  import sys  # pylint: disable=g-import-not-at-top
   cwd, workdir = straight_run
-  script = os.path.join(os.path.dirname(__file__), '..', 'experiments',
-                        'actor_width.py')
-  result = subprocess.run(
-      [sys.executable, script, f'--workdir={workdir}', '--episodes=3',
-       '--states=500'], cwd=cwd, env=cli_helpers.subprocess_env(cwd),
-      capture_output=True, text=True, timeout=600)
+  result = _run_experiment(
+      'actor_width.py', [f'--workdir={workdir}', '--episodes=3',
+                         '--states=500'], cwd)
   assert result.returncode == 0, result.stderr[-3000:]
   rows = re.findall(r'^\| (\d+) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| '
                     r'([-\d.]+) \| ([-\d.]+) \|$', result.stdout, re.M)
@@ -346,10 +351,7 @@ def test_actor_width_reproduces_the_runs_evaluation(straight_run, tmp_path):
     assert float(mode) == pytest.approx(ret, abs=0.051)
     assert 0 <= float(sampled) <= 300
   # No run there: one error line, non-zero exit, no table.
-  missing = subprocess.run(
-      [sys.executable, script, f'--workdir={tmp_path}'], cwd=cwd,
-      env=cli_helpers.subprocess_env(cwd), capture_output=True, text=True,
-      timeout=600)
+  missing = _run_experiment('actor_width.py', [f'--workdir={tmp_path}'], cwd)
   assert missing.returncode == 1 and '| seed |' not in missing.stdout
   errors = [l for l in missing.stderr.splitlines() if 'error:' in l]
   assert len(errors) == 1 and 'no run of imexbc-train' in errors[0], (
@@ -359,18 +361,12 @@ def test_actor_width_reproduces_the_runs_evaluation(straight_run, tmp_path):
 def test_maze_rollout_cells_reports_every_reset_cell(straight_run):
   # experiments/maze_rollout_cells.py on a finished run: one line per reset
   # cell, each ending in an open cell, and the mean of the printed returns.
-  import os  # pylint: disable=g-import-not-at-top
   import re  # pylint: disable=g-import-not-at-top
-  import subprocess  # pylint: disable=g-import-not-at-top
-  import sys  # pylint: disable=g-import-not-at-top
   from imexbc_jax.envs import maze2d  # pylint: disable=g-import-not-at-top
   cwd, workdir = straight_run
-  script = os.path.join(os.path.dirname(__file__), '..', 'experiments',
-                        'maze_rollout_cells.py')
-  result = subprocess.run(
-      [sys.executable, script, f'--workdir={workdir}', '--maze=umaze',
-       '--seed=1'], cwd=cwd, env=cli_helpers.subprocess_env(cwd),
-      capture_output=True, text=True, timeout=600)
+  result = _run_experiment(
+      'maze_rollout_cells.py', [f'--workdir={workdir}', '--maze=umaze',
+                                '--seed=1'], cwd)
   assert result.returncode == 0, result.stderr[-3000:]
   rows = re.findall(r'start \((\d+), (\d+)\): return +([\d.]+), ends in '
                     r'\((\d+), (\d+)\)', result.stdout)
@@ -383,10 +379,8 @@ def test_maze_rollout_cells_reports_every_reset_cell(straight_run):
   mean = np.mean([float(r[2]) for r in rows])
   assert f'mean return {mean:.1f} over {len(cells)} starts' in result.stdout
   # A run of another maze: one error line, non-zero exit, no rollouts.
-  wrong = subprocess.run(
-      [sys.executable, script, f'--workdir={workdir}', '--maze=medium'],
-      cwd=cwd, env=cli_helpers.subprocess_env(cwd), capture_output=True,
-      text=True, timeout=600)
+  wrong = _run_experiment('maze_rollout_cells.py',
+                          [f'--workdir={workdir}', '--maze=medium'], cwd)
   assert wrong.returncode == 1 and 'start (' not in wrong.stdout
   errors = [l for l in wrong.stderr.splitlines() if 'error:' in l]
   assert len(errors) == 1 and 'maze2d-umaze' in errors[0], wrong.stderr
