@@ -29,8 +29,10 @@ from imexbc_jax.envs import evaluate
 from imexbc_jax.envs import tasks
 
 _WORKDIR = flags.DEFINE_string('workdir', None, 'Run directory.', required=True)
-_STATES = flags.DEFINE_integer('states', 20000, 'Dataset states to measure.')
-_EPISODES = flags.DEFINE_integer('episodes', 100, 'MJX episodes per seed.')
+_STATES = flags.DEFINE_integer('states', 20000, 'Dataset states to measure.',
+                               lower_bound=1)
+_EPISODES = flags.DEFINE_integer('episodes', 100, 'MJX episodes per seed.',
+                                 lower_bound=1)
 
 # The algorithms whose actor is networks.TanhGaussianActor.
 TANH_GAUSSIAN = ('imbc', 'exbc', 'sac_n', 'edac', 'cql', 'iql')
@@ -70,6 +72,10 @@ def main(argv):
 
   task = run.config['task']
   env = tasks.make_env(task)
+  # The same guard as imexbc-eval's: this many CPU episodes would hang.
+  problem = evaluate.cpu_batch_problem(env, mean.shape[0] * _EPISODES.value)
+  if problem:
+    sys.exit(f'actor_width.py: error: seeds x --episodes = {problem}')
   key = train.eval_key(run.config['run']['seed'])
   length = tasks.episode_length(task)
   mode_returns = evaluate.make_evaluator(
