@@ -107,6 +107,57 @@ def test_controller_reaches_the_umaze_goal():
   assert (dist < mg.SOLVE_THRESHOLD).any(axis=1).mean() >= 0.8
 
 
+def test_waypoint_list_follows_d4rl_plan_once_scheme():
+  ctrl = mg.WaypointListController('medium', 2)
+  rng = np.random.default_rng(0)
+  cols = ctrl.shape[1]
+  # Ball 0 at cell (1, 1) heads to (6, 6); ball 1 starts in its target cell.
+  xy = np.array([[1.0, 1.0], [3.0, 2.0]])
+  target = np.array([[6.05, 5.95], [3.08, 1.96]])
+  ctrl.plan(np.ones(2, bool), xy, target, rng)
+  first = ctrl.next_cell[6 * cols + 6, 1 * cols + 1]
+  assert ctrl.waypoint_cell[0] == first != 6 * cols + 6
+  point = maze2d.cell_to_xy(np.unravel_index(first, ctrl.shape))
+  shift = point - ctrl.current[0]
+  assert np.all((shift >= 0) & (shift <= 0.2))  # -U(0, 0.2) per coordinate.
+  # In its target's cell the waypoint is the rounded target, unjittered.
+  np.testing.assert_array_equal(ctrl.current[1], [3.0, 2.0])
+  # Far from its waypoint the list stays; within 0.1 it advances one cell.
+  ctrl.step_action(xy, np.zeros((2, 2)), rng)
+  assert ctrl.waypoint_cell[0] == first
+  near = np.stack([ctrl.current[0] + 0.05, [3.0, 2.0]])
+  act = ctrl.step_action(near, np.zeros((2, 2)), rng)
+  np.testing.assert_allclose(act[0], np.clip(-10 * 0.05, -1, 1) * np.ones(2))
+  assert ctrl.waypoint_cell[0] == ctrl.next_cell[6 * cols + 6, first]
+  assert ctrl.reached_list(near).tolist() == [False, True]
+
+
+def test_waypoint_list_data_reach_targets_and_are_deterministic(tmp_path):
+  paths = [tmp_path / f'{i}.hdf5' for i in range(3)]
+  summaries = [
+      mg.generate_maze2d_dataset('umaze', p, num_transitions=3000, seed=0,
+                                 num_envs=10, action_noise=noise,
+                                 controller_kind='waypoint_list')
+      for p, noise in zip(paths, (mg.ACTION_NOISE, mg.ACTION_NOISE, 0.0))]
+  assert _sha256(paths[0]) == _sha256(paths[1])
+  arrays, attrs = _read(paths[0])
+  assert attrs['controller'] == 'waypoint_list'
+  # Without noise, each ball reaches a new target every ~100 of its 300
+  # steps, never timing out.
+  assert summaries[2]['goals_reached'] >= 20
+  assert summaries[2]['goals_timed_out'] == 0
+  closed = tmp_path / 'closed.hdf5'
+  mg.generate_maze2d_dataset('umaze', closed, num_transitions=3000, seed=0,
+                             num_envs=10)
+  closed_arrays, closed_attrs = _read(closed)
+  assert closed_attrs['controller'] == 'closed_loop'
+  assert not np.array_equal(arrays['actions'], closed_arrays['actions'])
+  with pytest.raises(ValueError, match='controller_kind'):
+    mg.generate_maze2d_dataset('umaze', tmp_path / 'x.hdf5',
+                               num_transitions=10, controller_kind='d4rl')
+  assert not (tmp_path / 'x.hdf5').exists()
+
+
 def test_batched_stepping_matches_the_env_step():
   rng = np.random.default_rng(3)
   qpos, qvel = mg._sample_initial_states(rng, maze2d.reset_cells('medium'), 4)

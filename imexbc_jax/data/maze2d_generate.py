@@ -40,6 +40,9 @@ Where this generator differs from D4RL, and why:
   waypoint is the centre of the next cell's square (D4RL's cell points are
   0.2 off the squares, see :mod:`imexbc_jax.envs.maze2d`), and a lookup
   table makes the same controller runnable in a jitted JAX evaluator.
+  ``controller_kind='waypoint_list'`` (:class:`WaypointListController`)
+  runs D4RL's plan-once scheme instead, for comparison; the registry's
+  datasets keep the closed loop.
 * ``timeouts`` cut each ball's run every ``EPISODE_LENGTHS[task]`` rows and
   at its end; ``terminals`` are all False (the maze has no terminal states).
   D4RL's released files instead set ``timeouts`` where a goal was reached
@@ -244,6 +247,84 @@ class WaypointController:
     return wp.reshape(self.shape + (2,))
 
 
+class WaypointListController(WaypointController):
+  """D4RL's own scheme: a waypoint list planned once per target (NumPy).
+
+  Unlike :class:`WaypointController`, which looks the waypoint up from the
+  ball's cell at every step, this one follows D4RL's ``_new_target`` and
+  ``get_action``: on a new target it lists the cell points of a grid path
+  from the ball's rounded position (``gridify_state``) to the target's
+  rounded position, each intermediate point shifted by ``-U(0, 0.2)`` per
+  coordinate, and steers to the current point until within
+  ``solve_threshold`` of it. The ball therefore slows at every waypoint.
+  The target counts as reached within ``solve_threshold`` of its rounded
+  point, as D4RL's controller measures it. State is per ball, so one
+  instance drives one batch of balls.
+  """
+
+  def __init__(self, task: str, num_envs: int):
+    super().__init__(task)
+    self.waypoint_cell = np.zeros(num_envs, np.int64)
+    self.current = np.zeros((num_envs, 2))
+    self.target_cell = np.zeros(num_envs, np.int64)
+
+  def _rounded_cell(self, xy: np.ndarray) -> np.ndarray:
+    """D4RL's gridify_state (round each coordinate), as a flat index."""
+    cell = np.rint(np.asarray(xy, np.float64)).astype(np.int64)
+    i = np.clip(cell[..., 0], 0, self.shape[0] - 1)
+    j = np.clip(cell[..., 1], 0, self.shape[1] - 1)
+    return i * self.shape[1] + j
+
+  def _point(self, cell: np.ndarray, target_cell: np.ndarray,
+             rng: np.random.Generator) -> np.ndarray:
+    """Cell points, intermediate ones jittered by -U(0, 0.2) (D4RL)."""
+    xy = maze2d.cell_to_xy(np.stack(np.unravel_index(cell, self.shape), -1))
+    jitter = 0.2 * rng.uniform(size=xy.shape)
+    return np.where((cell != target_cell)[:, None], xy - jitter, xy)
+
+  def _next(self, cell: np.ndarray, target_cell: np.ndarray) -> np.ndarray:
+    nxt = self.next_cell[target_cell, cell]
+    return np.where((cell == target_cell) | (nxt < 0), target_cell, nxt)
+
+  def plan(self, balls: np.ndarray, xy: np.ndarray, target: np.ndarray,
+           rng: np.random.Generator) -> None:
+    """New waypoint lists for the balls selected by the mask ``balls``."""
+    tcell = self._rounded_cell(target[balls])
+    start = self._rounded_cell(xy[balls])
+    # A rounded position can fall in a wall (cells' squares sit 0.2 off
+    # their points); plan from the ball's true cell then.
+    in_wall = ~self.free.reshape(-1)[start]
+    start = np.where(in_wall, self.cell_index(xy[balls]), start)
+    first = self._next(start, tcell)
+    self.target_cell[balls] = tcell
+    self.waypoint_cell[balls] = first
+    self.current[balls] = self._point(first, tcell, rng)
+
+  def step_action(self, xy: np.ndarray, velocity: np.ndarray,
+                  rng: np.random.Generator) -> np.ndarray:
+    """PD actions towards the current waypoints, then advances the lists."""
+    act = self.p_gain * (self.current - xy) + self.d_gain * velocity
+    close = np.linalg.norm(xy - self.current, axis=-1) < self.solve_threshold
+    advance = close & (self.waypoint_cell != self.target_cell)
+    if advance.any():
+      nxt = self._next(self.waypoint_cell[advance], self.target_cell[advance])
+      self.waypoint_cell[advance] = nxt
+      self.current[advance] = self._point(nxt, self.target_cell[advance], rng)
+    return np.clip(act, -1.0, 1.0)
+
+  def reached_list(self, xy: np.ndarray) -> np.ndarray:
+    """bool [balls]: within ``solve_threshold`` of the rounded targets."""
+    point = maze2d.cell_to_xy(
+        np.stack(np.unravel_index(self.target_cell, self.shape), -1))
+    return np.linalg.norm(xy - point, axis=-1) < self.solve_threshold
+
+
+# How the planner turns a target into actions: 'closed_loop' looks the
+# waypoint up every step (the default, and the published datasets);
+# 'waypoint_list' is D4RL's plan-once scheme (WaypointListController).
+CONTROLLERS = ('closed_loop', 'waypoint_list')
+
+
 @functools.lru_cache(maxsize=None)
 def controller(task: str) -> WaypointController:
   """The cached :class:`WaypointController` of ``task`` (D4RL's gains)."""
@@ -392,6 +473,7 @@ def generate_maze2d_dataset(task: str,
                             num_envs: int = DEFAULT_NUM_ENVS,
                             backend: str = 'mujoco',
                             action_noise: float = ACTION_NOISE,
+                            controller_kind: str = 'closed_loop',
                             progress: Optional[ProgressFn] = None
                             ) -> dict[str, Any]:
   """Generates a D4RL-style Maze2D dataset and writes it to ``path``.
@@ -408,6 +490,8 @@ def generate_maze2d_dataset(task: str,
       ``num_envs`` give byte-identical files.
     backend: 'mujoco' (C MuJoCo) only.
     action_noise: std of the Gaussian action noise (D4RL: 0.5).
+    controller_kind: one of ``CONTROLLERS``; 'waypoint_list' draws the
+      waypoints' jitter from the same generator, so its files differ.
     progress: called as ``progress(rows_done, num_transitions)``, e.g. a
       :class:`imexbc_jax.data.generate.StderrProgressBar`.
 
@@ -423,6 +507,9 @@ def generate_maze2d_dataset(task: str,
                      f'got {reward_type!r}')
   if backend not in BACKENDS:
     raise ValueError(f'backend must be one of {BACKENDS}, got {backend!r}')
+  if controller_kind not in CONTROLLERS:
+    raise ValueError(f'controller_kind must be one of {CONTROLLERS}, got '
+                     f'{controller_kind!r}')
   if num_transitions is None:
     num_transitions = DATASET_SIZES[task]
   if num_transitions < 1 or num_envs < 1:
@@ -444,6 +531,10 @@ def generate_maze2d_dataset(task: str,
   # D4RL draws the first target before the reset.
   target = _sample_targets(rng, cells, num_envs)
   balls.reset(qpos0, qvel0)
+  waypoint_list = None
+  if controller_kind == 'waypoint_list':
+    waypoint_list = WaypointListController(task, num_envs)
+    waypoint_list.plan(np.ones(num_envs, bool), qpos0, target, rng)
 
   shape = (horizon, num_envs)
   qpos = np.empty(shape + (2,))
@@ -455,17 +546,23 @@ def generate_maze2d_dataset(task: str,
   goal_steps = np.zeros(num_envs, np.int64)  # D4RL's ts.
   for t in range(horizon):
     qpos[t], qvel[t], goals[t] = balls.qpos, balls.qvel, target
-    act = ctrl.action(qpos[t], qvel[t], target)
+    if waypoint_list is None:
+      act = ctrl.action(qpos[t], qvel[t], target)
+      reached[t] = ctrl.reached(qpos[t], target)
+    else:
+      act = waypoint_list.step_action(qpos[t], qvel[t], rng)
+      reached[t] = waypoint_list.reached_list(qpos[t])
     act = act + action_noise * rng.standard_normal((num_envs, 2))
     # Rounded once, so that the file holds exactly what the sim applied.
     actions[t] = np.clip(act, -1.0, 1.0)
-    reached[t] = ctrl.reached(qpos[t], target)
     timed_out[t] = ~reached[t] & (goal_steps >= episode_length)
     balls.step(actions[t].astype(np.float64))
     done = reached[t] | timed_out[t]
     goal_steps = np.where(done, 0, goal_steps + 1)
     if done.any():
       target[done] = _sample_targets(rng, cells, int(done.sum()))
+      if waypoint_list is not None:  # D4RL plans from the post-step state.
+        waypoint_list.plan(done, balls.qpos, target, rng)
     if progress is not None:
       progress(min((t + 1) * num_envs, num_transitions - 1), num_transitions)
   final_qpos, final_qvel = balls.qpos.copy(), balls.qvel.copy()
@@ -516,6 +613,7 @@ def generate_maze2d_dataset(task: str,
       'd_gain': ctrl.d_gain,
       'solve_threshold': ctrl.solve_threshold,
       'action_noise': float(action_noise),
+      'controller': controller_kind,
       'target_noise': TARGET_NOISE,
       'model_sha256': model_sha256(balls.model),
       'model_hash_method': 'sha256 of mujoco.mj_saveModel MJB bytes',
@@ -555,6 +653,7 @@ def main(argv):
   generate_maze2d_dataset(
       f.task, f.out, reward_type=f.reward_type,
       num_transitions=f.transitions, seed=f.seed, num_envs=f.num_envs,
+      controller_kind=f.controller,
       progress=StderrProgressBar(f'maze2d-{f.task}-{f.reward_type}'))
   logging.info('wrote %s', f.out)
 
@@ -569,6 +668,9 @@ def _define_flags():
                        'Rows to write (default: D4RL size, 1M/2M/4M).')
   flags.DEFINE_integer('seed', 0, 'Seed.')
   flags.DEFINE_integer('num_envs', DEFAULT_NUM_ENVS, 'Balls run in parallel.')
+  flags.DEFINE_enum('controller', 'closed_loop', CONTROLLERS,
+                    'closed_loop (the registry\'s datasets) or waypoint_list '
+                    '(D4RL\'s plan-once waypoints, for comparison).')
 
 
 if __name__ == '__main__':
