@@ -208,12 +208,19 @@ class WaypointController:
     diagonal = np.arange(grid.size)
     self.waypoints[diagonal, diagonal] = np.nan
 
-  def cell_index(self, xy: np.ndarray) -> np.ndarray:
-    """Flat index of the cells holding xy ([..., 2]), clipped to the grid."""
-    cell = maze2d.xy_to_cell(xy)
+  def flat_index(self, cell: np.ndarray) -> np.ndarray:
+    """Flat index of cells (i, j) ([..., 2]), clipped to the grid."""
     i = np.clip(cell[..., 0], 0, self.shape[0] - 1)
     j = np.clip(cell[..., 1], 0, self.shape[1] - 1)
     return i * self.shape[1] + j
+
+  def cell_index(self, xy: np.ndarray) -> np.ndarray:
+    """Flat index of the cells holding xy ([..., 2]), clipped to the grid."""
+    return self.flat_index(maze2d.xy_to_cell(xy))
+
+  def cell_point(self, flat: np.ndarray) -> np.ndarray:
+    """Nominal xy (float64 [..., 2]) of flat cell indices."""
+    return maze2d.cell_to_xy(np.stack(np.unravel_index(flat, self.shape), -1))
 
   def waypoint(self, xy: np.ndarray, target: np.ndarray) -> np.ndarray:
     """Next waypoints (float64 [..., 2]) of balls at xy heading to target."""
@@ -270,15 +277,12 @@ class WaypointListController(WaypointController):
 
   def _rounded_cell(self, xy: np.ndarray) -> np.ndarray:
     """D4RL's gridify_state (round each coordinate), as a flat index."""
-    cell = np.rint(np.asarray(xy, np.float64)).astype(np.int64)
-    i = np.clip(cell[..., 0], 0, self.shape[0] - 1)
-    j = np.clip(cell[..., 1], 0, self.shape[1] - 1)
-    return i * self.shape[1] + j
+    return self.flat_index(np.rint(np.asarray(xy, np.float64)).astype(np.int64))
 
   def _point(self, cell: np.ndarray, target_cell: np.ndarray,
              rng: np.random.Generator) -> np.ndarray:
     """Cell points, intermediate ones jittered by -U(0, 0.2) (D4RL)."""
-    xy = maze2d.cell_to_xy(np.stack(np.unravel_index(cell, self.shape), -1))
+    xy = self.cell_point(cell)
     jitter = 0.2 * rng.uniform(size=xy.shape)
     return np.where((cell != target_cell)[:, None], xy - jitter, xy)
 
@@ -314,8 +318,7 @@ class WaypointListController(WaypointController):
 
   def reached_list(self, xy: np.ndarray) -> np.ndarray:
     """bool [balls]: within ``solve_threshold`` of the rounded targets."""
-    point = maze2d.cell_to_xy(
-        np.stack(np.unravel_index(self.target_cell, self.shape), -1))
+    point = self.cell_point(self.target_cell)
     return np.linalg.norm(xy - point, axis=-1) < self.solve_threshold
 
 
