@@ -246,3 +246,35 @@ def temperature_step(optimizer, log_alpha, opt_state, log_pi,
   grad = jax.grad(lambda la: losses.temperature_loss(jnp.exp(la), log_pi,
                                                      target_entropy))(log_alpha)
   return optimizer_step(optimizer, grad, opt_state, log_alpha)
+
+
+def actor_temperature_targets_step(actor_loss_fn, actor_opt, alpha_opt, state,
+                                   critic_params, target_entropy: float,
+                                   tau: float):
+  """The tail that ImBC, ExBC, SAC-N, EDAC and CQL share after their critic
+  step: one actor step, the eq. 7 temperature step on the actor's log pi,
+  and the Polyak step of the target critics towards this step's critics.
+
+  Args:
+    actor_loss_fn: actor params -> (loss, (log_pi, metrics)), the
+      algorithm's own policy loss with everything else bound.
+    state: the train state before this update (its actor, temperature and
+      target-critic fields are read).
+    critic_params: the critics after this update's critic step.
+  Returns:
+    (fields, actor metrics); ``fields`` holds the new actor_params,
+    actor_opt_state, log_alpha, alpha_opt_state and target_critic_params,
+    for ``state.replace(**fields, ...)``.
+  """
+  grads, (log_pi, metrics) = jax.grad(actor_loss_fn, has_aux=True)(
+      state.actor_params)
+  actor_params, actor_opt_state = optimizer_step(
+      actor_opt, grads, state.actor_opt_state, state.actor_params)
+  log_alpha, alpha_opt_state = temperature_step(
+      alpha_opt, state.log_alpha, state.alpha_opt_state, log_pi,
+      target_entropy)
+  target_critic_params = optax.incremental_update(
+      critic_params, state.target_critic_params, tau)
+  return dict(actor_params=actor_params, actor_opt_state=actor_opt_state,
+              log_alpha=log_alpha, alpha_opt_state=alpha_opt_state,
+              target_critic_params=target_critic_params), metrics

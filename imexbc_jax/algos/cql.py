@@ -38,7 +38,6 @@ import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import optax
 
 from imexbc_jax import losses
 from imexbc_jax import networks
@@ -297,33 +296,18 @@ def make(config: CQLConfig, obs_dim: int, act_dim: int) -> Algorithm:
     critic_params, critic_opt_state = common.optimizer_step(
         critic_opt, critic_grads, state.critic_opt_state, state.critic_params)
 
-    # Actor against the updated critics; BC before bc_warmup_steps.
+    # Actor against the updated critics (BC before bc_warmup_steps), then the
+    # temperature and the target critics.
     bc_phase = state.step < config.bc_warmup_steps
-    actor_grads, (log_pi, actor_metrics) = jax.grad(
-        actor_loss_fn, has_aux=True)(state.actor_params, critic_params,
+    fields, actor_metrics = common.actor_temperature_targets_step(
+        lambda params: actor_loss_fn(params, critic_params,
                                      batch.observations, batch.actions, alpha,
-                                     bc_phase, k_actor)
-    actor_params, actor_opt_state = common.optimizer_step(
-        actor_opt, actor_grads, state.actor_opt_state, state.actor_params)
-
-    log_alpha, alpha_opt_state = common.temperature_step(
-        alpha_opt, state.log_alpha, state.alpha_opt_state, log_pi,
-        target_entropy)
-
-    target_critic_params = optax.incremental_update(
-        critic_params, state.target_critic_params, config.tau)
-
-    new_state = TrainState(
-        actor_params=actor_params,
-        critic_params=critic_params,
-        target_critic_params=target_critic_params,
-        log_alpha=log_alpha,
-        actor_opt_state=actor_opt_state,
-        critic_opt_state=critic_opt_state,
-        alpha_opt_state=alpha_opt_state,
-        key=key,
-        step=state.step + 1,
-    )
+                                     bc_phase, k_actor),
+        actor_opt, alpha_opt, state, critic_params, target_entropy,
+        config.tau)
+    new_state = state.replace(
+        critic_params=critic_params, critic_opt_state=critic_opt_state,
+        key=key, step=state.step + 1, **fields)
     metrics = dict(alpha=alpha, target_mean=target.mean(),
                    bc_phase=bc_phase.astype(jnp.float32), **critic_metrics,
                    **actor_metrics)

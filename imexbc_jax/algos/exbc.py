@@ -20,7 +20,6 @@ from typing import Any, Optional, Tuple
 import flax.struct
 import jax
 import jax.numpy as jnp
-import optax
 
 from imexbc_jax import losses
 from imexbc_jax import networks
@@ -188,34 +187,18 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
     value_params, value_opt_state = common.optimizer_step(
         value_opt, value_grads, state.value_opt_state, state.value_params)
 
-    # Actor (eq. 17) with the MIS weights (eq. 14).
+    # Actor (eq. 17) with the MIS weights (eq. 14), temperature, targets.
     weights = losses.mis_weights(jax.lax.stop_gradient(advantages),
                                  config.dice_alpha, config.max_weight_exponent)
-    actor_grads, (log_pi, actor_metrics) = jax.grad(
-        actor_loss_fn, has_aux=True)(state.actor_params, critic_params, batch,
-                                     weights, alpha, k_actor)
-    actor_params, actor_opt_state = common.optimizer_step(
-        actor_opt, actor_grads, state.actor_opt_state, state.actor_params)
-
-    log_alpha, alpha_opt_state = common.temperature_step(
-        alpha_opt, state.log_alpha, state.alpha_opt_state, log_pi,
-        target_entropy)
-    target_critic_params = optax.incremental_update(
-        critic_params, state.target_critic_params, config.tau)
-
-    new_state = TrainState(
-        actor_params=actor_params,
-        critic_params=critic_params,
-        target_critic_params=target_critic_params,
-        value_params=value_params,
-        log_alpha=log_alpha,
-        actor_opt_state=actor_opt_state,
-        critic_opt_state=critic_opt_state,
-        value_opt_state=value_opt_state,
-        alpha_opt_state=alpha_opt_state,
-        key=key,
-        step=state.step + 1,
-    )
+    fields, actor_metrics = common.actor_temperature_targets_step(
+        lambda params: actor_loss_fn(params, critic_params, batch, weights,
+                                     alpha, k_actor),
+        actor_opt, alpha_opt, state, critic_params, target_entropy,
+        config.tau)
+    new_state = state.replace(
+        critic_params=critic_params, critic_opt_state=critic_opt_state,
+        value_params=value_params, value_opt_state=value_opt_state, key=key,
+        step=state.step + 1, **fields)
     metrics = dict(alpha=alpha, weight_mean=weights.mean(),
                    weight_max=weights.max(), **critic_metrics,
                    **value_metrics, **actor_metrics)

@@ -21,7 +21,6 @@ import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
-import optax
 
 from imexbc_jax import losses
 from imexbc_jax import networks
@@ -193,35 +192,17 @@ def make(config: ImBCConfig, obs_dim: int, act_dim: int) -> Algorithm:
       disc_params = jax.tree_util.tree_map(lambda w: jnp.clip(w, -c, c),
                                            disc_params)
 
-    # Actor (eq. 6) against the updated critics and discriminator.
-    actor_grads, (log_pi, actor_metrics) = jax.grad(
-        actor_loss_fn, has_aux=True)(state.actor_params, critic_params,
-                                     disc_params, batch.observations, alpha,
-                                     k_actor)
-    actor_params, actor_opt_state = common.optimizer_step(
-        actor_opt, actor_grads, state.actor_opt_state, state.actor_params)
-
-    # Temperature (eq. 7).
-    log_alpha, alpha_opt_state = common.temperature_step(
-        alpha_opt, state.log_alpha, state.alpha_opt_state, log_pi,
-        target_entropy)
-
-    target_critic_params = optax.incremental_update(
-        critic_params, state.target_critic_params, config.tau)
-
-    new_state = TrainState(
-        actor_params=actor_params,
-        critic_params=critic_params,
-        target_critic_params=target_critic_params,
-        disc_params=disc_params,
-        log_alpha=log_alpha,
-        actor_opt_state=actor_opt_state,
-        critic_opt_state=critic_opt_state,
-        disc_opt_state=disc_opt_state,
-        alpha_opt_state=alpha_opt_state,
-        key=key,
-        step=state.step + 1,
-    )
+    # Actor (eq. 6) against the updated critics and discriminator, then the
+    # temperature (eq. 7) and the target critics.
+    fields, actor_metrics = common.actor_temperature_targets_step(
+        lambda params: actor_loss_fn(params, critic_params, disc_params,
+                                     batch.observations, alpha, k_actor),
+        actor_opt, alpha_opt, state, critic_params, target_entropy,
+        config.tau)
+    new_state = state.replace(
+        critic_params=critic_params, critic_opt_state=critic_opt_state,
+        disc_params=disc_params, disc_opt_state=disc_opt_state, key=key,
+        step=state.step + 1, **fields)
     metrics = dict(alpha=alpha, **critic_metrics,
                    **disc_metrics, **actor_metrics)
     return new_state, metrics

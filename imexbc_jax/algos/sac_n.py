@@ -27,7 +27,6 @@ import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import optax
 
 from imexbc_jax import losses
 from imexbc_jax import networks
@@ -194,32 +193,16 @@ def _make(config: SACNConfig, obs_dim: int, act_dim: int, name: str,
     critic_params, critic_opt_state = common.optimizer_step(
         critic_opt, critic_grads, state.critic_opt_state, state.critic_params)
 
-    # Actor against the updated critics.
-    actor_grads, (log_pi, actor_metrics) = jax.grad(
-        actor_loss_fn, has_aux=True)(state.actor_params, critic_params,
-                                     batch.observations, alpha, k_actor)
-    actor_params, actor_opt_state = common.optimizer_step(
-        actor_opt, actor_grads, state.actor_opt_state, state.actor_params)
-
-    # Temperature, towards entropy H_bar.
-    log_alpha, alpha_opt_state = common.temperature_step(
-        alpha_opt, state.log_alpha, state.alpha_opt_state, log_pi,
-        target_entropy)
-
-    target_critic_params = optax.incremental_update(
-        critic_params, state.target_critic_params, config.tau)
-
-    new_state = TrainState(
-        actor_params=actor_params,
-        critic_params=critic_params,
-        target_critic_params=target_critic_params,
-        log_alpha=log_alpha,
-        actor_opt_state=actor_opt_state,
-        critic_opt_state=critic_opt_state,
-        alpha_opt_state=alpha_opt_state,
-        key=key,
-        step=state.step + 1,
-    )
+    # Actor against the updated critics, then the temperature (towards
+    # entropy H_bar) and the target critics.
+    fields, actor_metrics = common.actor_temperature_targets_step(
+        lambda params: actor_loss_fn(params, critic_params,
+                                     batch.observations, alpha, k_actor),
+        actor_opt, alpha_opt, state, critic_params, target_entropy,
+        config.tau)
+    new_state = state.replace(
+        critic_params=critic_params, critic_opt_state=critic_opt_state,
+        key=key, step=state.step + 1, **fields)
     metrics = dict(alpha=alpha, target_mean=target.mean(), **critic_metrics,
                    **actor_metrics)
     return new_state, metrics

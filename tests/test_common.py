@@ -1,0 +1,65 @@
+"""The update tail that ImBC, ExBC, SAC-N, EDAC and CQL share
+(``common.actor_temperature_targets_step``) against hand-written formulas: a
+gradient step on the actor and on log alpha (eq. 7), and the Polyak step of
+the target critics. Plain SGD stands in for Adam, whose first step has the
+size of the learning rate whatever the gradient, so that the step shows the
+gradient itself."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from imexbc_jax.algos import common
+
+ACTOR_LR, ALPHA_LR, TAU, TARGET_ENTROPY = 0.01, 0.1, 0.005, -2.0
+
+
+def test_actor_temperature_and_targets_match_hand_formulas():
+  rng = np.random.default_rng(0)
+  actor_params = {'w': jnp.asarray(rng.normal(size=(3, 4)), jnp.float32),
+                  'b': jnp.asarray(rng.normal(size=4), jnp.float32)}
+  old_targets = {'q': jnp.asarray(rng.normal(size=(5, 2)), jnp.float32)}
+  new_critics = {'q': jnp.asarray(rng.normal(size=(5, 2)), jnp.float32)}
+  noise = rng.normal(size=16)
+  log_pi = jnp.asarray(noise - noise.mean() + 2.5, jnp.float32)  # mean 2.5
+  actor_opt, alpha_opt = optax.sgd(ACTOR_LR), optax.sgd(ALPHA_LR)
+  log_alpha = jnp.asarray(np.log(0.3), jnp.float32)
+  state = common.SoftActorCriticState(
+      actor_params=actor_params, critic_params=new_critics,
+      target_critic_params=old_targets, log_alpha=log_alpha,
+      actor_opt_state=actor_opt.init(actor_params), critic_opt_state=(),
+      alpha_opt_state=alpha_opt.init(log_alpha), key=jax.random.PRNGKey(0),
+      step=jnp.asarray(0))
+
+  def actor_loss(params):  # gradients 2 (w - 1) and 2 b
+    loss = jnp.sum((params['w'] - 1.0) ** 2) + jnp.sum(params['b'] ** 2)
+    return loss, (log_pi, {'actor_loss': loss})
+
+  fields, metrics = jax.jit(
+      lambda s: common.actor_temperature_targets_step(
+          actor_loss, actor_opt, alpha_opt, s, new_critics, TARGET_ENTROPY,
+          TAU))(state)
+
+  assert set(fields) == {'actor_params', 'actor_opt_state', 'log_alpha',
+                         'alpha_opt_state', 'target_critic_params'}
+  np.testing.assert_allclose(metrics['actor_loss'],
+                             actor_loss(actor_params)[0], rtol=1e-6)
+  w, b = (np.asarray(actor_params[k], np.float64) for k in ('w', 'b'))
+  np.testing.assert_allclose(
+      fields['actor_params']['w'], w - ACTOR_LR * 2 * (w - 1),
+      rtol=0, atol=1e-6)
+  np.testing.assert_allclose(
+      fields['actor_params']['b'], b - ACTOR_LR * 2 * b,
+      rtol=0, atol=1e-6)
+  # Eq. 7: d/d log alpha of E[-alpha (log pi + H_bar)] = -alpha E[log pi + H_bar].
+  grad = -0.3 * np.mean(np.asarray(log_pi, np.float64) + TARGET_ENTROPY)
+  np.testing.assert_allclose(
+      fields['log_alpha'], np.log(0.3) - ALPHA_LR * grad,
+      rtol=0, atol=1e-6)
+  # Entropy -E[log pi] = -2.5 is below H_bar = -2, so alpha must grow.
+  assert fields['log_alpha'] > log_alpha
+  np.testing.assert_allclose(
+      fields['target_critic_params']['q'],
+      (1 - TAU) * np.asarray(old_targets['q']) + TAU * np.asarray(
+          new_critics['q']), rtol=1e-6, atol=1e-7)
