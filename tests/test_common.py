@@ -5,12 +5,18 @@ the target critics. Plain SGD stands in for Adam, whose first step has the
 size of the learning rate whatever the gradient, so that the step shows the
 gradient itself."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
+from imexbc_jax import algos
+from imexbc_jax import train
 from imexbc_jax.algos import common
+from imexbc_jax.types import dataset_from_numpy
 
 ACTOR_LR, ALPHA_LR, TAU, TARGET_ENTROPY = 0.01, 0.1, 0.005, -2.0
 
@@ -63,3 +69,47 @@ def test_actor_temperature_and_targets_match_hand_formulas():
       fields['target_critic_params']['q'],
       (1 - TAU) * np.asarray(old_targets['q']) + TAU * np.asarray(
           new_critics['q']), rtol=1e-6, atol=1e-7)
+
+
+def test_holding_the_temperature_keeps_alpha_and_its_optimiser_state():
+  state = common.SoftActorCriticState(
+      actor_params={'w': jnp.ones(3)}, critic_params={'q': jnp.ones(2)},
+      target_critic_params={'q': jnp.zeros(2)},
+      log_alpha=jnp.asarray(0.5), actor_opt_state=optax.sgd(0.1).init(
+          {'w': jnp.ones(3)}),
+      critic_opt_state=(), alpha_opt_state=common.adam(0.1).init(
+          jnp.asarray(0.5)),
+      key=jax.random.PRNGKey(0), step=jnp.asarray(0))
+  actor_loss = lambda p: (jnp.sum(p['w'] ** 2),
+                          (jnp.full(8, 3.0), {}))  # entropy -3 < H_bar
+  for tune in (True, False):
+    fields, _ = common.actor_temperature_targets_step(
+        actor_loss, optax.sgd(0.1), common.adam(0.1), state,
+        state.critic_params, TARGET_ENTROPY, TAU, tune_temperature=tune)
+    moved = float(fields['log_alpha']) != 0.5
+    assert moved == tune
+    if not tune:
+      assert fields['alpha_opt_state'] is state.alpha_opt_state
+    np.testing.assert_allclose(fields['actor_params']['w'], 0.8)
+
+
+@pytest.mark.parametrize('name', ['imbc', 'exbc'])
+def test_lambda_zero_holds_alpha_through_training(name):
+  """At lambda = 0 the actor loss has no alpha log pi term; eq. 7 alone would
+  raise log alpha by its learning rate every step (BUILD_NOTES)."""
+  module = algos.get(name)
+  rng = np.random.default_rng(1)
+  n, obs, act = 300, 4, 2
+  data = dataset_from_numpy(
+      rng.normal(size=(n, obs)), rng.uniform(-0.9, 0.9, (n, act)),
+      rng.normal(size=n), rng.normal(size=(n, obs)),
+      rng.uniform(size=n) < 0.05, np.arange(n) % 100 == 0)
+  for lambda_ in (0.0, 0.5):
+    config = dataclasses.replace(
+        module.default_config(), hidden_dims=(16,), batch_size=16,
+        ensemble_size=2, topk=1, lambda_=lambda_, init_alpha=0.3).validate()
+    algorithm = module.make(config, obs, act)
+    states = jax.vmap(algorithm.init)(train.seed_keys(0, 1))
+    states, _ = train.make_train_chunk(algorithm.update, 20)(states, data)
+    held = np.all(np.asarray(states.log_alpha) == np.float32(np.log(0.3)))
+    assert held == (lambda_ == 0.0), lambda_

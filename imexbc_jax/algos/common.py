@@ -250,7 +250,7 @@ def temperature_step(optimizer, log_alpha, opt_state, log_pi,
 
 def actor_temperature_targets_step(actor_loss_fn, actor_opt, alpha_opt, state,
                                    critic_params, target_entropy: float,
-                                   tau: float):
+                                   tau: float, tune_temperature: bool = True):
   """The tail that ImBC, ExBC, SAC-N, EDAC and CQL share after their critic
   step: one actor step, the eq. 7 temperature step on the actor's log pi,
   and the Polyak step of the target critics towards this step's critics.
@@ -261,6 +261,10 @@ def actor_temperature_targets_step(actor_loss_fn, actor_opt, alpha_opt, state,
     state: the train state before this update (its actor, temperature and
       target-critic fields are read).
     critic_params: the critics after this update's critic step.
+    tune_temperature: False holds alpha where it is. ImBC and ExBC pass
+      lambda > 0: at lambda = 0 their actor loss has no alpha log pi term, so
+      eq. 7 would raise log alpha by its learning rate every step, without
+      end, until the soft targets overflow (BUILD_NOTES, "lambda = 0").
   Returns:
     (fields, actor metrics); ``fields`` holds the new actor_params,
     actor_opt_state, log_alpha, alpha_opt_state and target_critic_params,
@@ -270,9 +274,12 @@ def actor_temperature_targets_step(actor_loss_fn, actor_opt, alpha_opt, state,
       state.actor_params)
   actor_params, actor_opt_state = optimizer_step(
       actor_opt, grads, state.actor_opt_state, state.actor_params)
-  log_alpha, alpha_opt_state = temperature_step(
-      alpha_opt, state.log_alpha, state.alpha_opt_state, log_pi,
-      target_entropy)
+  if tune_temperature:
+    log_alpha, alpha_opt_state = temperature_step(
+        alpha_opt, state.log_alpha, state.alpha_opt_state, log_pi,
+        target_entropy)
+  else:
+    log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt_state
   target_critic_params = optax.incremental_update(
       critic_params, state.target_critic_params, tau)
   return dict(actor_params=actor_params, actor_opt_state=actor_opt_state,

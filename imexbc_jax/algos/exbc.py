@@ -194,7 +194,7 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
         lambda params: actor_loss_fn(params, critic_params, batch, weights,
                                      alpha, k_actor),
         actor_opt, alpha_opt, state, critic_params, target_entropy,
-        config.tau)
+        config.tau, tune_temperature=config.lambda_ > 0)
     new_state = state.replace(
         critic_params=critic_params, critic_opt_state=critic_opt_state,
         value_params=value_params, value_opt_state=value_opt_state, key=key,

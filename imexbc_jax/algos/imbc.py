@@ -198,7 +198,7 @@ def make(config: ImBCConfig, obs_dim: int, act_dim: int) -> Algorithm:
         lambda params: actor_loss_fn(params, critic_params, disc_params,
                                      batch.observations, alpha, k_actor),
         actor_opt, alpha_opt, state, critic_params, target_entropy,
-        config.tau)
+        config.tau, tune_temperature=config.lambda_ > 0)
     new_state = state.replace(
         critic_params=critic_params, critic_opt_state=critic_opt_state,
         disc_params=disc_params, disc_opt_state=disc_opt_state, key=key,
