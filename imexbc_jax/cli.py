@@ -232,6 +232,12 @@ def build_configs():
     algo_config = dataclasses.replace(base, **overrides).validate()
   except ValueError as e:
     raise UserError(str(e)) from None
+  if (FLAGS['alpha_lr'].value is not None
+      and getattr(algo_config, 'lambda_', None) == 0):
+    # ImBC and ExBC hold alpha at lambda = 0 (BUILD_NOTES: no log pi term
+    # is left to tune it against), so the rate would be silently unused.
+    raise UserError('--alpha_lr has no effect with --lambda_=0, which holds '
+                    'the temperature at --init_alpha; drop --alpha_lr')
 
   run_values = {}
   for name in ('seeds', 'steps', 'chunk_steps', 'eval_every', 'eval_episodes',
