@@ -118,7 +118,8 @@ flags.DEFINE_list('hidden_dims', None, 'Hidden widths, e.g. 256,256,256.')
 flags.DEFINE_float('actor_lr', None, 'Actor learning rate.')
 flags.DEFINE_float('critic_lr', None, 'Critic learning rate.')
 flags.DEFINE_float('disc_lr', None, 'Discriminator learning rate.')
-flags.DEFINE_float('alpha_lr', None, 'Temperature learning rate.')
+flags.DEFINE_float('alpha_lr', None, 'Temperature learning rate (ImBC and '
+                   'ExBC hold the temperature at --lambda_=0).')
 flags.DEFINE_float('tau', None, 'Polyak rate of the target critics.')
 flags.DEFINE_float('q_grad_penalty', None, 'Weight of |dQ/da|^2 (eq. 8).')
 flags.DEFINE_enum('lipschitz', None, ['gradient_penalty', 'weight_clip'],
