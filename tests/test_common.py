@@ -113,3 +113,48 @@ def test_lambda_zero_holds_alpha_through_training(name):
     states, _ = train.make_train_chunk(algorithm.update, 20)(states, data)
     held = np.all(np.asarray(states.log_alpha) == np.float32(np.log(0.3)))
     assert held == (lambda_ == 0.0), lambda_
+
+
+@pytest.mark.parametrize('name', ['imbc', 'exbc'])
+def test_lambda_zero_skips_the_critics_and_leaves_the_actor_as_it_was(name):
+  """At lambda = 0 eq. 6 / eq. 17 read no Q, so the critics are not trained.
+  The actor must still follow the same path as with the critics trained:
+  lambda = 1e-30 trains them (and alpha) but weights them out of the actor's
+  loss below float32 resolution."""
+  module = algos.get(name)
+  rng = np.random.default_rng(2)
+  n, obs, act = 300, 4, 2
+  data = dataset_from_numpy(
+      rng.normal(size=(n, obs)), rng.uniform(-0.9, 0.9, (n, act)),
+      rng.normal(size=n), rng.normal(size=(n, obs)),
+      rng.uniform(size=n) < 0.05, np.arange(n) % 100 == 0)
+  out = {}
+  for lambda_ in (0.0, 1e-30):
+    config = dataclasses.replace(
+        module.default_config(), hidden_dims=(16,), batch_size=16,
+        ensemble_size=2, topk=1, lambda_=lambda_).validate()
+    algorithm = module.make(config, obs, act)
+    states = jax.vmap(algorithm.init)(train.seed_keys(0, 1))
+    init = jax.tree_util.tree_map(np.array, states)  # the chunk donates states
+    states, metrics = train.make_train_chunk(algorithm.update, 20)(states,
+                                                                   data)
+    out[lambda_] = (init, states, metrics)
+  init, skipped, metrics = out[0.0]
+  _, trained, trained_metrics = out[1e-30]
+  for field in ('critic_params', 'target_critic_params', 'critic_opt_state'):
+    for a, b in zip(jax.tree_util.tree_leaves(getattr(skipped, field)),
+                    jax.tree_util.tree_leaves(getattr(init, field))):
+      np.testing.assert_array_equal(a, b)
+  # The comparison run did train its critics, so the check above means
+  # something.
+  assert not np.allclose(
+      jax.tree_util.tree_leaves(trained.critic_params)[0],
+      jax.tree_util.tree_leaves(init.critic_params)[0])
+  assert 'critic_loss' not in metrics and 'q_policy_topk' not in metrics
+  assert 'critic_loss' in trained_metrics
+  for a, b in zip(jax.tree_util.tree_leaves(skipped.actor_params),
+                  jax.tree_util.tree_leaves(trained.actor_params)):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(metrics['actor_loss'],
+                             trained_metrics['actor_loss'], rtol=1e-5,
+                             atol=1e-6)

@@ -250,7 +250,8 @@ def temperature_step(optimizer, log_alpha, opt_state, log_pi,
 
 def actor_temperature_targets_step(actor_loss_fn, actor_opt, alpha_opt, state,
                                    critic_params, target_entropy: float,
-                                   tau: float, tune_temperature: bool = True):
+                                   tau: float, tune_temperature: bool = True,
+                                   update_targets: bool = True):
   """The tail that ImBC, ExBC, SAC-N, EDAC and CQL share after their critic
   step: one actor step, the eq. 7 temperature step on the actor's log pi,
   and the Polyak step of the target critics towards this step's critics.
@@ -265,6 +266,9 @@ def actor_temperature_targets_step(actor_loss_fn, actor_opt, alpha_opt, state,
       lambda > 0: at lambda = 0 their actor loss has no alpha log pi term, so
       eq. 7 would raise log alpha by its learning rate every step, without
       end, until the soft targets overflow (BUILD_NOTES, "lambda = 0").
+    update_targets: False keeps the target critics as they are; ImBC and ExBC
+      pass lambda > 0, since at lambda = 0 they neither train nor read the
+      critics.
   Returns:
     (fields, actor metrics); ``fields`` holds the new actor_params,
     actor_opt_state, log_alpha, alpha_opt_state and target_critic_params,
@@ -280,8 +284,11 @@ def actor_temperature_targets_step(actor_loss_fn, actor_opt, alpha_opt, state,
         target_entropy)
   else:
     log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt_state
-  target_critic_params = optax.incremental_update(
-      critic_params, state.target_critic_params, tau)
+  if update_targets:
+    target_critic_params = optax.incremental_update(
+        critic_params, state.target_critic_params, tau)
+  else:
+    target_critic_params = state.target_critic_params
   return dict(actor_params=actor_params, actor_opt_state=actor_opt_state,
               log_alpha=log_alpha, alpha_opt_state=alpha_opt_state,
               target_critic_params=target_critic_params), metrics

@@ -108,6 +108,10 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
   value_opt = common.adam(config.value_lr)
   alpha_opt = common.adam(config.alpha_lr)
   k = config.topk
+  # At lambda = 0 (BC only) eq. 17 reads neither Q nor alpha, and the value
+  # heads (eq. 15) never read Q, so the critics, their targets and the
+  # temperature stay at init and cost nothing.
+  train_critic = config.lambda_ > 0
 
   def init(key: jax.Array) -> TrainState:
     key, k_actor, k_critic, k_value = jax.random.split(key, 4)
@@ -149,14 +153,17 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
     # One actor pass serves both the sampled a^ and the dataset action's density.
     mean, log_std = actor.apply(actor_params, batch.observations)
     actions, log_pi = networks.sample_tanh_gaussian(mean, log_std, key)
-    q_pi = networks.ensemble_apply(critic, critic_params, batch.observations,
-                                   actions)
     log_pi_data = networks.tanh_gaussian_log_prob(mean, log_std, batch.actions)
+    metrics = dict(entropy=-log_pi.mean(), log_pi_data=log_pi_data.mean())
+    if train_critic:
+      q_pi = networks.ensemble_apply(critic, critic_params, batch.observations,
+                                     actions)
+      metrics['q_policy_topk'] = losses.topk_mean(q_pi, k).mean()
+    else:  # lambda = 0 zeroes the maxQ term; the zeros stand in for Q exactly.
+      q_pi = jnp.zeros((config.ensemble_size,) + log_pi.shape, log_pi.dtype)
     loss = losses.exbc_policy_loss(log_pi, q_pi, log_pi_data, weights, alpha,
                                    config.lambda_, k)
-    return loss, (log_pi, dict(actor_loss=loss, entropy=-log_pi.mean(),
-                               q_policy_topk=losses.topk_mean(q_pi, k).mean(),
-                               log_pi_data=log_pi_data.mean()))
+    return loss, (log_pi, dict(actor_loss=loss, **metrics))
 
   def update(state: TrainState, dataset: Dataset):
     key, k_batch, k_init, k_next, k_pen, k_actor = jax.random.split(
@@ -168,14 +175,19 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
     alpha = jnp.exp(state.log_alpha)
 
     # Critic (eqs. 3 and 8), shared with ImBC.
-    next_actions, next_log_pi = policy_sample(
-        state.actor_params, batch.next_observations, k_next)
-    penalty_actions, _ = policy_sample(state.actor_params, batch.observations,
-                                       k_pen)
-    critic_params, critic_opt_state, critic_metrics = common.soft_critic_step(
-        critic, critic_opt, state.critic_params, state.target_critic_params,
-        state.critic_opt_state, batch, next_actions, next_log_pi,
-        penalty_actions, alpha, config.gamma, config.q_grad_penalty)
+    if train_critic:
+      next_actions, next_log_pi = policy_sample(
+          state.actor_params, batch.next_observations, k_next)
+      penalty_actions, _ = policy_sample(state.actor_params,
+                                         batch.observations, k_pen)
+      critic_params, critic_opt_state, critic_metrics = common.soft_critic_step(
+          critic, critic_opt, state.critic_params, state.target_critic_params,
+          state.critic_opt_state, batch, next_actions, next_log_pi,
+          penalty_actions, alpha, config.gamma, config.q_grad_penalty)
+    else:
+      critic_params, critic_opt_state = (state.critic_params,
+                                         state.critic_opt_state)
+      critic_metrics = {}
 
     # Value heads (eq. 15), all M in one vmapped network. The eq. 14 weights
     # come from the same pass, i.e. from the heads before this step's update:
@@ -194,7 +206,8 @@ def make(config: ExBCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
         lambda params: actor_loss_fn(params, critic_params, batch, weights,
                                      alpha, k_actor),
         actor_opt, alpha_opt, state, critic_params, target_entropy,
-        config.tau, tune_temperature=config.lambda_ > 0)
+        config.tau, tune_temperature=train_critic,
+        update_targets=train_critic)
     new_state = state.replace(
         critic_params=critic_params, critic_opt_state=critic_opt_state,
         value_params=value_params, value_opt_state=value_opt_state, key=key,

@@ -133,6 +133,9 @@ def make(config: ImBCConfig, obs_dim: int, act_dim: int) -> Algorithm:
   n, k = config.ensemble_size, config.topk
   gp_weight = (config.disc_gp_weight if config.lipschitz == 'gradient_penalty'
                else 0.0)
+  # At lambda = 0 (BC only) eq. 6 reads neither Q nor alpha, so the critics,
+  # their targets and the temperature stay at init and cost nothing.
+  train_critic = config.lambda_ > 0
 
   def init(key: jax.Array) -> TrainState:
     key, k_actor, k_critic, k_disc = jax.random.split(key, 4)
@@ -156,12 +159,15 @@ def make(config: ImBCConfig, obs_dim: int, act_dim: int) -> Algorithm:
   def actor_loss_fn(actor_params, critic_params, disc_params, observations,
                     alpha, key):
     actions, log_pi = policy_sample(actor_params, observations, key)
-    q_pi = q_values(critic_params, observations, actions)
     d_pi = disc.apply(disc_params, observations, actions)
+    metrics = dict(entropy=-log_pi.mean(), d_policy=d_pi.mean())
+    if train_critic:
+      q_pi = q_values(critic_params, observations, actions)
+      metrics['q_policy_topk'] = losses.topk_mean(q_pi, k).mean()
+    else:  # lambda = 0 zeroes the maxQ term; the zeros stand in for Q exactly.
+      q_pi = jnp.zeros((n,) + log_pi.shape, log_pi.dtype)
     loss = losses.imbc_policy_loss(log_pi, q_pi, d_pi, alpha, config.lambda_, k)
-    return loss, (log_pi, dict(actor_loss=loss, entropy=-log_pi.mean(),
-                               q_policy_topk=losses.topk_mean(q_pi, k).mean(),
-                               d_policy=d_pi.mean()))
+    return loss, (log_pi, dict(actor_loss=loss, **metrics))
 
   def update(state: TrainState, dataset: Dataset):
     key, k_batch, k_next, k_pen, k_gp, k_actor = jax.random.split(state.key, 6)
@@ -170,15 +176,20 @@ def make(config: ImBCConfig, obs_dim: int, act_dim: int) -> Algorithm:
 
     # Critic (eqs. 3 and 8). One detached policy sample at s serves the
     # penalty and D's loss.
-    next_actions, next_log_pi = policy_sample(
-        state.actor_params, batch.next_observations, k_next)
     policy_actions, _ = policy_sample(state.actor_params, batch.observations,
                                       k_pen)
     policy_actions = jax.lax.stop_gradient(policy_actions)
-    critic_params, critic_opt_state, critic_metrics = common.soft_critic_step(
-        critic, critic_opt, state.critic_params, state.target_critic_params,
-        state.critic_opt_state, batch, next_actions, next_log_pi,
-        policy_actions, alpha, config.gamma, config.q_grad_penalty)
+    if train_critic:
+      next_actions, next_log_pi = policy_sample(
+          state.actor_params, batch.next_observations, k_next)
+      critic_params, critic_opt_state, critic_metrics = common.soft_critic_step(
+          critic, critic_opt, state.critic_params, state.target_critic_params,
+          state.critic_opt_state, batch, next_actions, next_log_pi,
+          policy_actions, alpha, config.gamma, config.q_grad_penalty)
+    else:
+      critic_params, critic_opt_state = (state.critic_params,
+                                         state.critic_opt_state)
+      critic_metrics = {}
 
     # Discriminator (eq. 5).
     disc_grads, disc_metrics = jax.grad(discriminator_loss, argnums=1,
@@ -198,7 +209,8 @@ def make(config: ImBCConfig, obs_dim: int, act_dim: int) -> Algorithm:
         lambda params: actor_loss_fn(params, critic_params, disc_params,
                                      batch.observations, alpha, k_actor),
         actor_opt, alpha_opt, state, critic_params, target_entropy,
-        config.tau, tune_temperature=config.lambda_ > 0)
+        config.tau, tune_temperature=train_critic,
+        update_targets=train_critic)
     new_state = state.replace(
         critic_params=critic_params, critic_opt_state=critic_opt_state,
         disc_params=disc_params, disc_opt_state=disc_opt_state, key=key,
