@@ -35,6 +35,9 @@ PRESETS = {
 RUN_DEFAULTS = dict(dataset='hopper-random-mjx-v0', seeds=1, steps=100_000,
                     chunk_steps=1_000, eval_every=10_000, eval_episodes=100,
                     unroll=1)
+# Critic and temperature flags that ImBC and ExBC never use at lambda = 0.
+LAMBDA_ZERO_UNUSED = ('ensemble_size', 'topk', 'critic_lr', 'tau',
+                      'q_grad_penalty', 'init_alpha')
 # Flags that map one-to-one onto fields of the algorithm's config.
 ALGO_FLAGS = ('ensemble_size', 'topk', 'lambda_', 'gamma', 'batch_size',
               'hidden_dims', 'actor_lr', 'critic_lr', 'disc_lr', 'alpha_lr',
@@ -111,7 +114,8 @@ _MATMUL_PRECISION = flags.DEFINE_enum(
     '(bfloat16 products, float32 sums; <= 4% faster, measured). CPU: exact.')
 flags.DEFINE_integer('ensemble_size', None, 'N, critics in the ensemble.')
 flags.DEFINE_integer('topk', None, 'K of topK: mean of the K smallest Qs.')
-flags.DEFINE_float('lambda_', None, 'Weight of maxQ vs BC (eq. 6).')
+flags.DEFINE_float('lambda_', None, 'Weight of maxQ vs BC (eqs. 6, 17); at 0 '
+                   '(BC only) ImBC and ExBC train no critic.')
 flags.DEFINE_float('gamma', None, 'Discount.')
 flags.DEFINE_integer('batch_size', None, 'Batch size.')
 flags.DEFINE_list('hidden_dims', None, 'Hidden widths, e.g. 256,256,256.')
@@ -233,12 +237,18 @@ def build_configs():
     algo_config = dataclasses.replace(base, **overrides).validate()
   except ValueError as e:
     raise UserError(str(e)) from None
-  if (FLAGS['alpha_lr'].value is not None
-      and getattr(algo_config, 'lambda_', None) == 0):
+  if getattr(algo_config, 'lambda_', None) == 0:
     # ImBC and ExBC hold alpha at lambda = 0 (BUILD_NOTES: no log pi term
     # is left to tune it against), so the rate would be silently unused.
-    raise UserError('--alpha_lr has no effect with --lambda_=0, which holds '
-                    'the temperature at --init_alpha; drop --alpha_lr')
+    if FLAGS['alpha_lr'].value is not None:
+      raise UserError('--alpha_lr has no effect with --lambda_=0, which holds '
+                      'the temperature at --init_alpha; drop --alpha_lr')
+    # BC only neither trains nor reads the critics or the temperature.
+    for name in LAMBDA_ZERO_UNUSED:
+      if FLAGS[name].value is not None:
+        raise UserError(f'--{name} has no effect with --lambda_=0 (BC only: '
+                        f'no critic or temperature is trained or read); drop '
+                        f'--{name}')
 
   run_values = {}
   for name in ('seeds', 'steps', 'chunk_steps', 'eval_every', 'eval_episodes',

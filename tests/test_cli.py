@@ -74,6 +74,8 @@ BAD_INPUTS = [
     (['--lambda_=0', '--alpha_lr=1e-3'], '--alpha_lr has no effect'),
     (['--algo=exbc', '--lambda_=0', '--alpha_lr=1e-3'],
      '--alpha_lr has no effect'),
+    (['--lambda_=0', '--critic_lr=1e-3'], '--critic_lr has no effect'),
+    (['--algo=exbc', '--lambda_=0', '--topk=1'], '--topk has no effect'),
     (['--mis_heads=5'], '--mis_heads does not apply to --algo=imbc'),
     (['--algo=exbc', '--lipschitz=weight_clip'],
      '--lipschitz does not apply to --algo=exbc'),
