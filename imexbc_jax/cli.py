@@ -37,7 +37,7 @@ RUN_DEFAULTS = dict(dataset='hopper-random-mjx-v0', seeds=1, steps=100_000,
                     unroll=1)
 # Critic and temperature flags that ImBC and ExBC never use at lambda = 0.
 LAMBDA_ZERO_UNUSED = ('ensemble_size', 'topk', 'critic_lr', 'tau',
-                      'q_grad_penalty', 'init_alpha')
+                      'q_grad_penalty', 'init_alpha', 'alpha_lr')
 # Flags that map one-to-one onto fields of the algorithm's config.
 ALGO_FLAGS = ('ensemble_size', 'topk', 'lambda_', 'gamma', 'batch_size',
               'hidden_dims', 'actor_lr', 'critic_lr', 'disc_lr', 'alpha_lr',
@@ -238,12 +238,8 @@ def build_configs():
   except ValueError as e:
     raise UserError(str(e)) from None
   if getattr(algo_config, 'lambda_', None) == 0:
-    # ImBC and ExBC hold alpha at lambda = 0 (BUILD_NOTES: no log pi term
-    # is left to tune it against), so the rate would be silently unused.
-    if FLAGS['alpha_lr'].value is not None:
-      raise UserError('--alpha_lr has no effect with --lambda_=0, which holds '
-                      'the temperature at --init_alpha; drop --alpha_lr')
-    # BC only neither trains nor reads the critics or the temperature.
+    # BC only neither trains nor reads the critics or the temperature
+    # (BUILD_NOTES, "lambda = 0"), so these would be silently unused.
     for name in LAMBDA_ZERO_UNUSED:
       if FLAGS[name].value is not None:
         raise UserError(f'--{name} has no effect with --lambda_=0 (BC only: '

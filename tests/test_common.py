@@ -93,17 +93,21 @@ def test_holding_the_temperature_keeps_alpha_and_its_optimiser_state():
     np.testing.assert_allclose(fields['actor_params']['w'], 0.8)
 
 
+def _random_dataset(seed, n=300, obs=4, act=2):
+  rng = np.random.default_rng(seed)
+  data = dataset_from_numpy(
+      rng.normal(size=(n, obs)), rng.uniform(-0.9, 0.9, (n, act)),
+      rng.normal(size=n), rng.normal(size=(n, obs)),
+      rng.uniform(size=n) < 0.05, np.arange(n) % 100 == 0)
+  return obs, act, data
+
+
 @pytest.mark.parametrize('name', ['imbc', 'exbc'])
 def test_lambda_zero_holds_alpha_through_training(name):
   """At lambda = 0 the actor loss has no alpha log pi term; eq. 7 alone would
   raise log alpha by its learning rate every step (BUILD_NOTES)."""
   module = algos.get(name)
-  rng = np.random.default_rng(1)
-  n, obs, act = 300, 4, 2
-  data = dataset_from_numpy(
-      rng.normal(size=(n, obs)), rng.uniform(-0.9, 0.9, (n, act)),
-      rng.normal(size=n), rng.normal(size=(n, obs)),
-      rng.uniform(size=n) < 0.05, np.arange(n) % 100 == 0)
+  obs, act, data = _random_dataset(seed=1)
   for lambda_ in (0.0, 0.5):
     config = dataclasses.replace(
         module.default_config(), hidden_dims=(16,), batch_size=16,
@@ -122,12 +126,7 @@ def test_lambda_zero_skips_the_critics_and_leaves_the_actor_as_it_was(name):
   lambda = 1e-30 trains them (and alpha) but weights them out of the actor's
   loss below float32 resolution."""
   module = algos.get(name)
-  rng = np.random.default_rng(2)
-  n, obs, act = 300, 4, 2
-  data = dataset_from_numpy(
-      rng.normal(size=(n, obs)), rng.uniform(-0.9, 0.9, (n, act)),
-      rng.normal(size=n), rng.normal(size=(n, obs)),
-      rng.uniform(size=n) < 0.05, np.arange(n) % 100 == 0)
+  obs, act, data = _random_dataset(seed=2)
   out = {}
   for lambda_ in (0.0, 1e-30):
     config = dataclasses.replace(
