@@ -16,7 +16,10 @@ The report (OUT.md, OUT.csv, OUT.png) has, per pair: the final normalised
 score as mean ± standard deviation across seeds, the standard error within
 seeds (of each seed's evaluation mean over its episodes, averaged over
 seeds), the mean over training, and updates/s; the plot has one panel per
-dataset with every method's across-seed mean curve and ±1 std band.
+dataset with every method's across-seed mean curve and ±1 std band. A
+dataset whose task has no expert return yet (the generated locomotion data
+before their behaviour policies ship) is reported in raw episode returns,
+its rows marked "return" in the score column.
 --report_only skips training and reports what ROOT holds.
 
 --parts=P trains each pair as P self-contained programs over consecutive
@@ -113,13 +116,15 @@ def train_pair(method: str, dataset: str) -> int:
 
 
 def _read_run(run_dir: str):
+  """summary.json, and eval.csv as {step: {seed: (return, normalised)}}."""
   with open(os.path.join(run_dir, 'summary.json')) as f:
     summary = json.load(f)
-  by_step: dict[int, dict[int, float]] = {}
+  by_step: dict[int, dict[int, tuple[float, float]]] = {}
   with open(os.path.join(run_dir, 'eval.csv')) as f:
     for row in csv.DictReader(f):
       value = row['normalized_score']
       by_step.setdefault(int(row['step']), {})[int(row['seed'])] = (
+          float(row['return_mean']),
           float(value) if value not in ('', 'None') else np.nan)
   return summary, by_step
 
@@ -131,8 +136,9 @@ _PER_SEED = ('per_seed_normalized_scores', 'per_seed_return_se',
 
 def load_parts(run_dirs: list[str]):
   """The finished parts of one pair (one directory, or the --parts ones) as
-  one run: (summary, steps (T,), normalised scores (T, S)), seeds in index
-  order; the timing is the mean over the parts' programs."""
+  one run: (summary, steps (T,), curves (T, S, 2) of [return, normalised
+  score]), seeds in index order; the timing is the mean over the parts'
+  programs."""
   loaded = [_read_run(d) for d in run_dirs]
   summaries = [s for s, _ in loaded]
   firsts = [s.get('first_seed', 0) for s in summaries]
@@ -146,7 +152,8 @@ def load_parts(run_dirs: list[str]):
   seeds = sorted(set().union(*(set(row) for row in by_step.values())))
   steps = np.array([s for s in sorted(by_step)
                     if len(by_step[s]) == len(seeds)])
-  scores = np.array([[by_step[s][i] for i in seeds] for s in steps])
+  curves = np.array([[by_step[s][i] for i in seeds] for s in steps],
+                    float).reshape(len(steps), len(seeds), 2)
   merged = dict(summaries[0], seeds=sum(s['seeds'] for s in summaries),
                 first_seed=summaries[0].get('first_seed', 0),
                 programs=len(summaries))
@@ -161,28 +168,34 @@ def load_parts(run_dirs: list[str]):
     values = [t.get(key) for t in timings]
     merged['timing'][key] = (None if None in values
                              else float(np.mean(values)))
-  return merged, steps, scores
+  return merged, steps, curves
 
 
-def summarize(summary: dict, scores: np.ndarray) -> dict:
-  """The table's numbers for one run (normalised where R_max is known)."""
-  final = np.asarray(summary['per_seed_normalized_scores'] or [np.nan],
-                     float)
-  r_max, r_min = summary['expert_return'], summary['random_return']
-  if r_max is None:
-    se_within = np.nan
-  else:
+def normalisable(summary: dict) -> bool:
+  """Whether the run's task has an expert return (R_max) to normalise by."""
+  return summary.get('expert_return') is not None
+
+
+def summarize(summary: dict, curves: np.ndarray, normalised: bool) -> dict:
+  """The table's numbers for one run: normalised scores, or raw returns
+  where the dataset's task has no expert return (e.g. the generated
+  locomotion data before its behaviour policies exist)."""
+  se_within = float(np.mean(summary['per_seed_return_se']))
+  if normalised:
+    final = np.asarray(summary['per_seed_normalized_scores'], float)
     # The normalisation is affine: an SE scales by 100 / (R_max - R_min).
-    se_within = float(np.mean(summary['per_seed_return_se'])) * 100.0 / (
-        r_max - r_min)
+    se_within *= 100.0 / (summary['expert_return'] - summary['random_return'])
+  else:
+    final = np.asarray(summary['per_seed_returns'], float)
   timing = summary.get('timing', {})
   return dict(
       seeds=summary['seeds'], programs=summary['programs'],
       steps=summary['steps'],
+      score='normalised' if normalised else 'return',
       final_mean=float(final.mean()),
       final_std=float(final.std(ddof=1)) if final.size > 1 else 0.0,
       se_within_seeds=se_within,
-      training_mean=float(np.nanmean(scores)),
+      training_mean=float(curves[..., int(normalised)].mean()),
       final_return_mean=summary['final_return_mean'],
       updates_per_second_per_seed=timing.get('updates_per_second_per_seed'),
       seed_updates_per_second=timing.get('seed_updates_per_second'),
@@ -195,7 +208,7 @@ def _fmt(x, spec='.1f'):
 
 
 def report(pairs, out: str) -> list[dict]:
-  rows, curves = [], {}
+  loaded = []
   for method, dataset in pairs:
     run_dirs = [d for d, _, _ in part_dirs(method, dataset)]
     missing = [os.path.basename(d) for d in run_dirs
@@ -204,10 +217,20 @@ def report(pairs, out: str) -> list[dict]:
       print(f'!! {run_name(method, dataset)}: no summary.json in '
             f'{", ".join(missing)}, left out')
       continue
-    summary, steps, scores = load_parts(run_dirs)
+    loaded.append((method, *load_parts(run_dirs)))
+  # One unit per dataset, so that its rows and curves compare: normalised
+  # only if every run of it has an expert return.
+  normalised = {}
+  for _, summary, _, _ in loaded:
+    normalised[summary['dataset']] = (
+        normalised.get(summary['dataset'], True) and normalisable(summary))
+  rows, curves = [], {}
+  for method, summary, steps, curve in loaded:
+    unit = normalised[summary['dataset']]
     rows.append(dict(method=method, dataset=summary['dataset'],
-                     **summarize(summary, scores)))
-    curves.setdefault(summary['dataset'], []).append((method, steps, scores))
+                     **summarize(summary, curve, unit)))
+    curves.setdefault(summary['dataset'], []).append(
+        (method, steps, curve[..., int(unit)]))
   if not rows:
     raise app.UsageError(f'no finished runs in {_ROOT.value}')
   os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
@@ -215,19 +238,23 @@ def report(pairs, out: str) -> list[dict]:
     writer = csv.DictWriter(f, fieldnames=list(rows[0]))
     writer.writeheader()
     writer.writerows(rows)
-  lines = ['| dataset | method | seeds | steps | final normalised (mean ± std '
+  lines = ['| dataset | method | seeds | steps | score | final (mean ± std '
            'across seeds) | SE within seeds | mean over training | '
            'updates/s per seed | seed-updates/s (per program) | device |',
-           '|' + ' --- |' * 10]
+           '|' + ' --- |' * 11]
   for r in rows:
     lines.append(
         f"| {r['dataset']} | {r['method']} | {r['seeds']}"
         + (f" (in {r['programs']} programs)" if r['programs'] > 1 else '')
-        + f" | {r['steps']:,} | "
+        + f" | {r['steps']:,} | {r['score']} | "
         f"{_fmt(r['final_mean'])} ± {_fmt(r['final_std'])} | "
         f"{_fmt(r['se_within_seeds'], '.2f')} | {_fmt(r['training_mean'])} | "
         f"{_fmt(r['updates_per_second_per_seed'], ',.0f')} | "
         f"{_fmt(r['seed_updates_per_second'], ',.0f')} | {r['device']} |")
+  if not all(normalised.values()):
+    lines.append('\n"return": the task has no expert return to normalise by '
+                 '(no behaviour policy shipped yet), so the scores are '
+                 'undiscounted episode returns.')
   table = '\n'.join(lines)
   with open(out + '.md', 'w') as f:
     f.write(table + '\n')
@@ -240,12 +267,12 @@ def report(pairs, out: str) -> list[dict]:
                            squeeze=False)
   for ax, (dataset, entries) in zip(axes[0], sorted(curves.items())):
     for method, steps, scores in entries:
-      centre, spread = np.nanmean(scores, axis=1), np.nanstd(scores, axis=1)
+      centre, spread = scores.mean(axis=1), scores.std(axis=1)
       ax.plot(steps, centre, label=method)
       ax.fill_between(steps, centre - spread, centre + spread, alpha=0.2)
     ax.set_title(f'{dataset} ({entries[0][2].shape[1]} seeds, ±1 std)')
     ax.set_xlabel('gradient steps')
-    ax.set_ylabel('normalised score')
+    ax.set_ylabel('normalised score' if normalised[dataset] else 'return')
     ax.legend(fontsize=8)
   fig.tight_layout()
   fig.savefig(out + '.png', dpi=100)

@@ -25,7 +25,12 @@ def _compare(args, cwd, env_extra=None):
 
 
 def _fake_run(run_dir, scores, steps, return_se, r_min=0.0, r_max=200.0,
-              first_seed=0, rate=500.0):
+              first_seed=0, rate=500.0, returns=None,
+              dataset='maze2d-umaze-mjx-v1'):
+  """A finished run's eval.csv and summary.json: normalised `scores` (T, S),
+  or with r_max=None (no expert return) raw `returns` (T, S) only."""
+  if returns is None:
+    returns = np.zeros_like(scores)
   os.makedirs(run_dir)
   with open(os.path.join(run_dir, 'eval.csv'), 'w', newline='') as f:
     writer = csv.DictWriter(f, fieldnames=['step', 'seed', 'return_mean',
@@ -35,12 +40,16 @@ def _fake_run(run_dir, scores, steps, return_se, r_min=0.0, r_max=200.0,
     for t, step in enumerate(steps):
       for seed in range(scores.shape[1]):
         writer.writerow(dict(step=step, seed=first_seed + seed,
-                             return_mean=0.0,
-                             return_se=0.0, normalized_score=scores[t, seed],
+                             return_mean=returns[t, seed], return_se=0.0,
+                             normalized_score=('' if r_max is None
+                                               else scores[t, seed]),
                              episodes=10))
-  summary = dict(dataset='maze2d-umaze-mjx-v1', seeds=scores.shape[1],
+  summary = dict(dataset=dataset, seeds=scores.shape[1],
                  first_seed=first_seed, steps=int(steps[-1]),
-                 per_seed_normalized_scores=list(scores[-1]),
+                 per_seed_normalized_scores=(
+                     [None] * scores.shape[1] if r_max is None
+                     else list(scores[-1])),
+                 per_seed_returns=list(returns[-1]),
                  per_seed_return_se=list(return_se), expert_return=r_max,
                  random_return=r_min, final_return_mean=1.0,
                  timing=dict(updates_per_second_per_seed=rate,
@@ -77,6 +86,43 @@ def test_report_matches_numpy(tmp_path):
   table = open(str(out) + '.md').read()
   assert table.count('\n') == 4  # header, rule, two rows
   assert os.path.getsize(str(out) + '.png') > 1000
+
+
+def test_dataset_without_expert_return_reports_returns(tmp_path):
+  """hopper-random before its behaviour policies ship has no R_max: its rows
+  give raw returns (not n/a), while a normalisable dataset in the same
+  report keeps normalised scores."""
+  rng = np.random.default_rng(1)
+  steps = np.array([10, 20])
+  returns = rng.normal(100, 30, size=(2, 3))
+  se = rng.uniform(1, 3, size=3)
+  _fake_run(str(tmp_path / 'runs' / 'iql__hopper-random-mjx-v0'),
+            np.zeros((2, 3)), steps, se, r_max=None, returns=returns,
+            dataset='hopper-random-mjx-v0')
+  scores = rng.normal(50, 10, size=(2, 3))
+  _fake_run(str(tmp_path / 'runs' / 'iql__maze2d-umaze-mjx-v1'), scores,
+            steps, se)
+  out = tmp_path / 'cmp'
+  result = _compare(['--methods=iql', '--datasets=hopper-random-mjx-v0,'
+                     'maze2d-umaze-mjx-v1', '--report_only',
+                     f'--root={tmp_path / "runs"}', f'--out={out}'], tmp_path)
+  assert result.returncode == 0, result.stderr[-2000:]
+  with open(str(out) + '.csv') as f:
+    rows = {r['dataset']: r for r in csv.DictReader(f)}
+  raw = rows['hopper-random-mjx-v0']
+  assert raw['score'] == 'return'
+  np.testing.assert_allclose(float(raw['final_mean']), returns[-1].mean())
+  np.testing.assert_allclose(float(raw['final_std']),
+                             returns[-1].std(ddof=1))
+  np.testing.assert_allclose(float(raw['se_within_seeds']), se.mean())
+  np.testing.assert_allclose(float(raw['training_mean']), returns.mean())
+  norm = rows['maze2d-umaze-mjx-v1']
+  assert norm['score'] == 'normalised'
+  np.testing.assert_allclose(float(norm['final_mean']), scores[-1].mean())
+  np.testing.assert_allclose(float(norm['training_mean']), scores.mean())
+  table = open(str(out) + '.md').read()
+  assert 'n/a' not in table
+  assert 'no expert return to normalise by' in table
 
 
 def test_parts_of_a_pair_report_as_one_run(tmp_path):
