@@ -17,6 +17,7 @@ from absl import app
 from absl import flags
 import numpy as np
 
+from imexbc_jax.data import behaviour
 from imexbc_jax.data import registry
 from imexbc_jax.data.d4rl import DatasetError
 from imexbc_jax.data.d4rl import episode_returns
@@ -37,13 +38,24 @@ D4RL_ROWS = {
 }
 
 
-def _row(task: str, quality: str) -> str:
+def _missing_cell(error: registry.MissingPolicyError) -> str:
+  """The policy file a row waits for, relative to the policies folder."""
+  return 'no policy: ' + os.path.relpath(error.wanted,
+                                         behaviour.policies_dir())
+
+
+def _row(task: str, quality: str, missing: list[str]) -> str:
+  """One table row; a missing policy's path is also added to ``missing``."""
   name = registry.locomotion_name(task, quality)
   d4rl_rows = D4RL_ROWS[quality]
   if isinstance(d4rl_rows, dict):
     d4rl_rows = d4rl_rows[task]
   try:
     info = registry.resolve(name, generate_if_missing=_GENERATE.value)
+  except registry.MissingPolicyError as e:
+    missing.append(e.wanted)
+    return (f'| {name} | - | - | - | - | - | - | {d4rl_rows:,} | '
+            f'{_missing_cell(e)} |')
   except DatasetError as e:
     return f'| {name} | - | - | - | - | - | - | {d4rl_rows:,} | ({e}) |'
   raw = read_d4rl_arrays(info.path)
@@ -62,9 +74,15 @@ def main(argv):
   lines = ['| dataset | rows | episodes | return mean | min | max | '
            'normalised (data) | D4RL v2 rows | file |',
            '|' + '---|' * 9]
+  missing = []
   for task in LOCOMOTION_TASKS:
     for quality in registry.GENERATED_QUALITIES:
-      lines.append(_row(task, quality))
+      lines.append(_row(task, quality, missing))
+  if missing:
+    lines += ['', f'{len(set(missing))} behaviour policy file(s) are missing '
+              f'from {behaviour.policies_dir()}: train them on a GPU with '
+              'experiments/gpu_behaviour.sh TASK (or set $IMEXBC_POLICIES '
+              'to a folder that has them).']
   table = '\n'.join(lines)
   print(table)
   if _OUT.value:

@@ -13,6 +13,7 @@ from imexbc_jax.data import behaviour
 from imexbc_jax.data import generate
 from imexbc_jax.data import registry
 from imexbc_jax.data.d4rl import DatasetError
+from imexbc_jax.data.d4rl import episode_returns
 from imexbc_jax.data.d4rl import read_d4rl_arrays
 
 from cli_helpers import error_line
@@ -192,6 +193,32 @@ def test_missing_policy_is_one_clear_error(suite):
   message = str(e.value)
   assert 'no medium behaviour policy for walker2d' in message
   assert 'train_behaviour_policies.py' in message and '\n' not in message
+
+
+def test_dataset_table_rows_and_missing_policies(suite):
+  """The summary table: a cached dataset's row holds its own statistics; a
+  quality without a policy gets a short cell and one footnote line."""
+  info = registry.resolve('hopper-medium-mjx-v0')
+  returns = episode_returns(read_d4rl_arrays(info.path))
+  table = suite / 'table.md'
+  env = dict(os.environ, IMEXBC_DATA=str(suite / 'cache'),
+             IMEXBC_POLICIES=str(suite / 'policies'), JAX_PLATFORMS='cpu')
+  proc = subprocess.run(
+      [sys.executable, 'experiments/dataset_table.py', f'--out={table}'],
+      capture_output=True, text=True, env=env, timeout=300, check=False,
+      cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  rows = {line.split(' | ')[0][2:]: line.split(' | ')
+          for line in table.read_text().splitlines()
+          if line.startswith('| ') and 'mjx-v0' in line}
+  assert len(rows) == 15
+  medium = rows['hopper-medium-mjx-v0']
+  assert medium[1:4] == ['400', f'{len(returns):,}', f'{returns.mean():.1f}']
+  assert rows['walker2d-medium-replay-mjx-v0'][-1] == (
+      'no policy: walker2d/replay_*.npz |')
+  # hopper has all its policies; its expert file is just not cached yet.
+  assert 'no policy' not in rows['hopper-expert-mjx-v0'][-1]
+  assert '6 behaviour policy file(s) are missing' in table.read_text()
 
 
 def _imexbc_data(args, suite):

@@ -174,6 +174,14 @@ def locomotion_name(task: str, quality: str) -> str:
   return f'{task}-{quality}-mjx-{GENERATED_VERSION}'
 
 
+class MissingPolicyError(DatasetError):
+  """A generated quality whose behaviour policy file is not installed."""
+
+  def __init__(self, message: str, wanted: str):
+    super().__init__(message)
+    self.wanted = wanted  # The path (or glob) that was looked for.
+
+
 def _policies_for(task: str, quality: str) -> list:
   """The behaviour policies a quality is generated with (loaded)."""
   from imexbc_jax.data import behaviour  # pylint: disable=g-import-not-at-top
@@ -188,11 +196,11 @@ def _policies_for(task: str, quality: str) -> list:
     if not os.path.exists(paths[0]):
       paths = []
   if not paths:
-    raise DatasetError(
+    raise MissingPolicyError(
         f'{locomotion_name(task, quality)}: no {quality} behaviour policy for '
         f'{task} ({wanted} is missing); train one on a GPU with '
         f'experiments/train_behaviour_policies.py, or use '
-        f'{locomotion_name(task, "random")} or a D4RL file')
+        f'{locomotion_name(task, "random")} or a D4RL file', wanted)
   return [behaviour.load_policy(p) for p in paths]
 
 
