@@ -3,8 +3,8 @@ r"""The dataset summary table: the 15 generated locomotion datasets.
 For each ``{task}-{quality}-mjx-v0`` (made first with ``--generate``, else
 read from the cache ``$IMEXBC_DATA``): rows, episodes, episode return mean /
 min / max and the normalised score of the data's mean episode return (our
-measured R_min / R_max), next to D4RL's v2 dataset of the same name (rows
-and episodes, from the TFDS catalogue of the D4RL datasets).
+measured R_min / R_max), next to D4RL's v2 dataset of the same name (its
+rows, and its episodes from the TFDS catalogue of the D4RL datasets).
 
   python experiments/dataset_table.py [--generate] [--out=table.md]
 """
@@ -36,6 +36,17 @@ D4RL_ROWS = {
     'medium-expert': 2_000_000,
     'medium-replay': dict(registry.MEDIUM_REPLAY_SIZE),
 }
+# Episodes of D4RL's v2 datasets: the 'train' split sizes of TFDS's
+# d4rl_mujoco_{task} catalogue pages (tensorflow/datasets
+# docs/catalog/d4rl_mujoco_*.md, dataset version 1.2.0).
+D4RL_EPISODES = {
+    'halfcheetah': {'random': 1_000, 'medium': 1_000, 'medium-replay': 202,
+                    'medium-expert': 2_000, 'expert': 1_000},
+    'hopper': {'random': 45_240, 'medium': 2_187, 'medium-replay': 2_041,
+               'medium-expert': 3_214, 'expert': 1_028},
+    'walker2d': {'random': 48_908, 'medium': 1_191, 'medium-replay': 1_093,
+                 'medium-expert': 2_191, 'expert': 1_001},
+}
 
 
 def _missing_cell(error: registry.MissingPolicyError) -> str:
@@ -50,14 +61,14 @@ def _row(task: str, quality: str, missing: list[str]) -> str:
   d4rl_rows = D4RL_ROWS[quality]
   if isinstance(d4rl_rows, dict):
     d4rl_rows = d4rl_rows[task]
+  d4rl = f'{d4rl_rows:,} | {D4RL_EPISODES[task][quality]:,}'
   try:
     info = registry.resolve(name, generate_if_missing=_GENERATE.value)
   except registry.MissingPolicyError as e:
     missing.append(e.wanted)
-    return (f'| {name} | - | - | - | - | - | - | {d4rl_rows:,} | '
-            f'{_missing_cell(e)} |')
+    return f'| {name} | - | - | - | - | - | - | {d4rl} | {_missing_cell(e)} |'
   except DatasetError as e:
-    return f'| {name} | - | - | - | - | - | - | {d4rl_rows:,} | ({e}) |'
+    return f'| {name} | - | - | - | - | - | - | {d4rl} | ({e}) |'
   raw = read_d4rl_arrays(info.path)
   returns = episode_returns(raw)
   score = scores.normalized_score(float(np.mean(returns)), task, 'generated')
@@ -65,15 +76,15 @@ def _row(task: str, quality: str, missing: list[str]) -> str:
   size_mib = os.path.getsize(info.path) / 2**20
   return (f'| {name} | {len(raw["rewards"]):,} | {len(returns):,} | '
           f'{np.mean(returns):.1f} | {np.min(returns):.1f} | '
-          f'{np.max(returns):.1f} | {score_text} | {d4rl_rows:,} | '
+          f'{np.max(returns):.1f} | {score_text} | {d4rl} | '
           f'{size_mib:.0f} MiB |')
 
 
 def main(argv):
   del argv
   lines = ['| dataset | rows | episodes | return mean | min | max | '
-           'normalised (data) | D4RL v2 rows | file |',
-           '|' + '---|' * 9]
+           'normalised (data) | D4RL v2 rows | D4RL v2 episodes | file |',
+           '|' + '---|' * 10]
   missing = []
   for task in LOCOMOTION_TASKS:
     for quality in registry.GENERATED_QUALITIES:
