@@ -12,6 +12,8 @@
 # (git-ignored). A call that stops at TRAIN_SECONDS returns it as
 # $OUT/progress_TASK.tar.gz; unpack that here into behaviour_progress/ and
 # run the same call again (a fresh machine is fine).
+# BEHAVIOUR_FLAGS adds flags to the trainer (e.g. a small --num_timesteps and
+# --hparams for a dry run on the CPU with stubs for the GPU tools).
 set -uo pipefail
 source experiments/device_setup.sh || exit 1
 task=$1
@@ -19,7 +21,7 @@ train_s=${2:-400}
 out_dir=/tmp/policies
 python3 experiments/train_behaviour_policies.py --task="$task" \
   --out_dir="$out_dir" --progress_dir=behaviour_progress \
-  --train_time_limit_s="$train_s" 2>&1 \
+  --train_time_limit_s="$train_s" ${BEHAVIOUR_FLAGS:-} 2>&1 \
   | tee "$OUT/train_$task.log" | grep -v -i "warning"
 status=${PIPESTATUS[0]}
 if (( status == 3 )); then

@@ -687,7 +687,8 @@ def main(argv):
         f'planned, {hp["num_evals"] - 1} checkpoints, seed {seed}, on '
         f'{metadata["device"]}', flush=True)
 
-  task_dir = os.path.join(_OUT_DIR.value, task)
+  # Absolute: brax's orbax save (--progress_dir) refuses relative paths.
+  task_dir = os.path.abspath(os.path.join(_OUT_DIR.value, task))
   os.makedirs(task_dir, exist_ok=True)
   total = hp['num_evals'] - 1
   progress, previous, train_hp, segment_seed = None, [], hp, seed
@@ -696,7 +697,7 @@ def main(argv):
     if trainer != 'ppo':
       raise app.UsageError('--progress_dir needs --trainer=ppo: brax\'s SAC '
                            'cannot start from saved params')
-    staging = os.path.join(_PROGRESS_DIR.value, task)
+    staging = os.path.abspath(os.path.join(_PROGRESS_DIR.value, task))
     os.makedirs(staging, exist_ok=True)
     progress = Progress(staging, dict(task=task, trainer=trainer, seed=seed,
                                       hyper_parameters=hp))

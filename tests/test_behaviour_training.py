@@ -94,16 +94,16 @@ SMOKE = ('num_envs=8,batch_size=8,num_minibatches=2,unroll_length=10,'
 @pytest.mark.slow
 def test_a_paused_run_continues_to_every_checkpoint(tmp_path):
   """A 1 s limit pauses after 2 checkpoints (the fewest it stops at), the
-  second call adds the third and last, then the run is finalised."""
+  second call adds the third and last, then the run is finalised. The
+  folders are relative, as gpu_behaviour.sh passes them."""
   args = [sys.executable,
           os.path.join(REPO, 'experiments', 'train_behaviour_policies.py'),
           '--task=hopper', '--num_timesteps=2400', '--num_evals=4',
-          '--eval_episodes=8', f'--out_dir={tmp_path / "out"}',
-          f'--progress_dir={tmp_path / "progress"}',
+          '--eval_episodes=8', '--out_dir=out', '--progress_dir=progress',
           '--train_time_limit_s=1', f'--hparams={SMOKE}']
   env = dict(subprocess_env(), PYTHONPATH=REPO)
   first = subprocess.run(args, env=env, capture_output=True, text=True,
-                         timeout=900, check=False)
+                         timeout=900, check=False, cwd=tmp_path)
   assert first.returncode == 3, first.stderr[-3000:]
   assert 'paused with 2 of 3 checkpoints' in first.stdout
   state = json.loads(
@@ -112,7 +112,7 @@ def test_a_paused_run_continues_to_every_checkpoint(tmp_path):
   assert not (tmp_path / 'out' / 'hopper' / 'expert.npz').exists()
 
   second = subprocess.run(args, env=env, capture_output=True, text=True,
-                          timeout=900, check=False)
+                          timeout=900, check=False, cwd=tmp_path)
   assert second.returncode == 0, second.stderr[-3000:]
   assert 'continuing after checkpoint 1 (1,600 env steps)' in second.stdout
   from imexbc_jax.data import behaviour  # pylint: disable=g-import-not-at-top
