@@ -91,9 +91,11 @@ def main(argv):
       lines.append(_row(task, quality, missing))
   if missing:
     lines += ['', f'{len(set(missing))} behaviour policy file(s) are missing '
-              f'from {behaviour.policies_dir()}: train them on a GPU with '
-              'experiments/gpu_behaviour.sh TASK (or set $IMEXBC_POLICIES '
-              'to a folder that has them).']
+              f'from {behaviour.policies_dir()}: train them with '
+              'experiments/train_behaviour_policies.py --task=TASK '
+              '--trainer=mujoco_ppo (CPU) or experiments/gpu_behaviour.sh '
+              'TASK (GPU), or set $IMEXBC_POLICIES to a folder that has '
+              'them.']
   table = '\n'.join(lines)
   print(table)
   if _OUT.value:

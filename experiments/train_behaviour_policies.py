@@ -44,6 +44,14 @@ remaining checkpoints at the same spacing, and finishes once all exist. A
 continuation restores the networks but starts a fresh optimiser state and
 fresh envs (brax restores params only); progress.json records each segment.
 
+On a CPU (no GPU): --trainer=mujoco_ppo trains with our PPO
+(imexbc_jax/data/mujoco_ppo.py) in C MuJoCo envs of the same model, at
+~10k env steps/s on 2 cores, and measures medium and expert in C MuJoCo
+(--measure_backend), sampled as the dataset generator samples;
+--mjx_check_episodes=N adds an MJX measurement over N episodes:
+  PYTHONPATH=. python experiments/train_behaviour_policies.py --task=hopper \
+      --trainer=mujoco_ppo --mjx_check_episodes=64
+
 CPU smoke run (minutes):
   PYTHONPATH=. python experiments/train_behaviour_policies.py --task=hopper \
       --num_timesteps=20000 --num_evals=3 --eval_episodes=16 \
@@ -78,10 +86,11 @@ import numpy as np
 
 from imexbc_jax import train as train_lib
 from imexbc_jax.data import behaviour
+from imexbc_jax.data import mujoco_ppo
 from imexbc_jax.envs import evaluate
 from imexbc_jax.envs import locomotion
 
-TRAINERS = ('ppo', 'sac')
+TRAINERS = ('ppo', 'sac', 'mujoco_ppo')
 
 # Hyper-parameters per (task, trainer): brax trainer keyword arguments, plus
 # 'network' for the network factory's. Numbers only are taken from:
@@ -146,6 +155,20 @@ HPARAMS: dict[tuple[str, str], dict[str, Any]] = {
         discounting=0.99, learning_rate=1e-3, num_envs=128, batch_size=512,
         grad_updates_per_step=8, max_replay_size=4 * 1_048_576,
         min_replay_size=8192, network=dict(q_network_layer_norm=True)),
+    # [cleanrl] our PPO on C MuJoCo (imexbc_jax.data.mujoco_ppo), for a CPU:
+    # CleanRL's ppo_continuous_action.py MuJoCo defaults (lr 3e-4 annealed,
+    # gamma 0.99, GAE 0.95, clip 0.2, 10 epochs, entropy 0, value 0.5, grad
+    # norm 0.5, 64x64 policy), except 64 envs x 128 steps (not 1 x 2048) per
+    # iteration in 32 minibatches, a 256x256 value net and swish (brax's
+    # policy activation, which the behaviour-policy format supports).
+    # 50 checkpoints (every 10 iterations, 81,920 steps): the returns rise
+    # fast early, and medium is chosen among them.
+    ('hopper', 'mujoco_ppo'): dict(num_timesteps=4_000_000, num_evals=51),
+    ('walker2d', 'mujoco_ppo'): dict(num_timesteps=4_000_000, num_evals=51),
+    # halfcheetah's return keeps growing for longer: 6M steps, 74
+    # checkpoints of 10 iterations.
+    ('halfcheetah', 'mujoco_ppo'): dict(num_timesteps=6_000_000,
+                                        num_evals=75),
 }
 _BRAX = 'google/brax notebooks/training.ipynb @ 0b96d056'
 _PLAYGROUND = ('google-deepmind/mujoco_playground mujoco_playground/config/'
@@ -158,6 +181,10 @@ SOURCES = {
     ('walker2d', 'sac'): _BRAX,
     ('halfcheetah', 'sac'): _PLAYGROUND + ' brax_sac_config (CheetahRun)',
 }
+_CLEANRL = ('vwxyzjn/cleanrl cleanrl/ppo_continuous_action.py defaults '
+            '(changed: see script)')
+SOURCES.update({(t, 'mujoco_ppo'): _CLEANRL
+                for t in ('halfcheetah', 'hopper', 'walker2d')})
 # Trainer arguments --hparams may not set: the script passes them itself,
 # or (deterministic_eval) medium must be chosen by stochastic returns.
 _NOT_OVERRIDABLE = frozenset((
@@ -166,7 +193,8 @@ _NOT_OVERRIDABLE = frozenset((
     'restore_checkpoint_path', 'restore_params', 'eval_env', 'wrap_env_fn',
     'randomization_fn', 'deterministic_eval'))
 # The networks' activations (brax's defaults, which the table keeps).
-ACTIVATION = {'ppo': 'swish', 'sac': 'relu'}
+ACTIVATION = {'ppo': 'swish', 'sac': 'relu',
+              'mujoco_ppo': mujoco_ppo.ACTIVATION}
 
 _TASK = flags.DEFINE_enum('task', None, locomotion.LOCOMOTION_TASKS,
                           'Task to train.', required=True)
@@ -195,6 +223,15 @@ _PROGRESS_DIR = flags.DEFINE_string(
     'progress_dir', None, 'PPO: keep the run\'s progress in '
     '<progress_dir>/<task>/ so that a run stopped by --train_time_limit_s '
     'continues when the same command runs again (see the module docstring).')
+_MEASURE_BACKEND = flags.DEFINE_enum(
+    'measure_backend', None, ('mjx', 'mujoco'), 'What steps our evaluation '
+    'of medium and expert (R_max): the MJX evaluator, or C MuJoCo on the '
+    'same model, sampled as the dataset generator samples (default: mujoco '
+    'for --trainer=mujoco_ppo, else mjx).')
+_MJX_CHECK_EPISODES = flags.DEFINE_integer(
+    'mjx_check_episodes', 0, 'With --measure_backend=mujoco: also measure '
+    'medium and expert over this many MJX episodes, recorded in their '
+    'metadata, to show the two backends agree.')
 _HPARAMS = flags.DEFINE_list(
     'hparams', [], 'Overrides of the table, key=value (Python literals), '
     'e.g. num_envs=8,num_eval_envs=4; network.<key>=value for the network.')
@@ -236,6 +273,8 @@ def _provide_device_put_replicated() -> None:
 
 
 def _trainer_module(trainer: str):
+  if trainer == 'mujoco_ppo':
+    return mujoco_ppo
   _provide_device_put_replicated()
   if trainer == 'ppo':
     from brax.training.agents.ppo import train as ppo  # pylint: disable=g-import-not-at-top
@@ -277,7 +316,8 @@ def resolve_hparams(task: str, trainer: str, num_timesteps, num_evals,
   if hp['num_evals'] < 3:
     # Medium must be a trained checkpoint before the expert.
     raise app.UsageError('--num_evals must be >= 3 (2 trained checkpoints)')
-  if hp.get('episode_length') != locomotion.EPISODE_LENGTH:
+  if hp.get('episode_length', locomotion.EPISODE_LENGTH) != (
+      locomotion.EPISODE_LENGTH):
     logging.warning('episode_length %s differs from the datasets\' %d',
                     hp.get('episode_length'), locomotion.EPISODE_LENGTH)
   return hp
@@ -285,6 +325,12 @@ def resolve_hparams(task: str, trainer: str, num_timesteps, num_evals,
 
 def planned_env_steps(trainer: str, hp: dict[str, Any]) -> int:
   """The env steps brax will run (it rounds up per evaluation)."""
+  if trainer == 'mujoco_ppo':
+    defaults = inspect.signature(mujoco_ppo.train).parameters
+    get = lambda k: hp.get(k, defaults[k].default)
+    return mujoco_ppo.planned_env_steps(
+        hp['num_timesteps'], hp['num_evals'], get('num_envs'),
+        get('unroll_length'))
   iterations = max(hp['num_evals'] - 1, 1)
   repeat = hp.get('action_repeat', 1)
   if trainer == 'ppo':
@@ -399,7 +445,7 @@ class CheckpointRecorder:
         index, step, path, policy, ev['episode_reward'],
         ev['episode_reward_std']))
     print(f'checkpoint {index:>{self._width}d}: {step:>12,d} env steps, '
-          f'brax return {ev["episode_reward"]:10.1f} '
+          f'eval return {ev["episode_reward"]:10.1f} '
           f'+- {ev["episode_reward_std"]:7.1f}  '
           f'({time.perf_counter() - self._t0:.0f} s)', flush=True)
     if self._on_saved is not None:
@@ -501,14 +547,23 @@ class Progress:
 def train_checkpoints(env, trainer: str, hp: dict[str, Any], seed: int,
                       recorder: CheckpointRecorder, staging: str,
                       brax_save_dir: str | None = None,
-                      brax_restore: str | None = None) -> None:
+                      brax_restore: str | None = None,
+                      task: str | None = None) -> None:
   """Runs brax's trainer on ``env``; the recorder receives every checkpoint.
 
   PPO only: ``brax_save_dir`` makes brax save its params (normaliser, policy,
   value) at every checkpoint, ``brax_restore`` starts from such a save.
+  ``mujoco_ppo`` trains in C MuJoCo envs of ``task`` instead of ``env``.
   """
   module = _trainer_module(trainer)
   kwargs = {k: v for k, v in hp.items() if k != 'network'}
+  if trainer == 'mujoco_ppo':
+    module.train(
+        task=task, seed=seed, progress_fn=recorder.on_eval,
+        policy_params_fn=lambda step, _, params: recorder.on_params(
+            step, params[0], params[1]),
+        **kwargs)
+    return
   if trainer == 'ppo':
     from brax.training.agents.ppo import networks  # pylint: disable=g-import-not-at-top
     factory = functools.partial(networks.make_ppo_networks, **hp['network'])
@@ -599,20 +654,46 @@ def measure_returns(env, policies: dict[str, behaviour.BehaviourPolicy],
   return out
 
 
+def measure_returns_mujoco(task: str,
+                           policies: dict[str, behaviour.BehaviourPolicy],
+                           episodes: int, seed: int
+                           ) -> dict[str, dict[str, Any]]:
+  """:func:`measure_returns` in C MuJoCo, with the dataset generator's
+  episode sampling (same seed: same initial states and noise for each)."""
+  out = {}
+  for name, policy in policies.items():
+    start = time.perf_counter()
+    returns, lengths = mujoco_ppo.policy_returns(task, policy, episodes,
+                                                 seed)
+    run_s = time.perf_counter() - start
+    if not np.all(np.isfinite(returns)):
+      raise RuntimeError(f'{name}: non-finite returns in our evaluation')
+    std = float(np.std(returns, ddof=1)) if returns.size > 1 else float('nan')
+    out[name] = {
+        'mean': float(returns.mean()), 'std': std,
+        'se': std / math.sqrt(returns.size), 'episodes': int(returns.size),
+        'seed': seed, 'mean_length': float(lengths.mean()),
+        'max_length': int(lengths.max()),
+        'wall_s': {'compile': 0.0, 'run': round(run_s, 1)},
+    }
+  return out
+
+
 def reference_entry(measured: dict[str, Any], policy_sha256: str,
                     trainer: str, env_steps: int, training_seed: int,
-                    versions: dict[str, Any]) -> dict[str, Any]:
+                    versions: dict[str, Any],
+                    backend: str = 'mjx') -> dict[str, Any]:
   """The expert's entry, in reference_returns.json's "random" format."""
   entry = {k: measured[k] for k in ('mean', 'se', 'std', 'episodes',
                                     'mean_length', 'max_length', 'seed',
-                                    'wall_s')}
+                                    'wall_s') if k in measured}
   entry.update(
       batch_episodes=measured['episodes'],
       date=_now(),
       command=shlex.join(sys.argv),
       xla_flags=os.environ.get('XLA_FLAGS', ''),
       device=jax.devices()[0].device_kind,
-      backend='mjx',
+      backend=backend,
       max_steps=locomotion.EPISODE_LENGTH,
       versions=versions,
       policy='expert.npz',
@@ -642,7 +723,7 @@ def install(task_dir: str, staging: str, keep: list[Checkpoint],
 
 def print_table(checkpoints: list[Checkpoint], medium: int,
                 measured: dict[str, dict[str, Any]]) -> None:
-  print(f'\n{"ckpt":>4} {"env steps":>12} {"brax return":>12} '
+  print(f'\n{"ckpt":>4} {"env steps":>12} {"eval return":>12} '
         f'{"+-":>7}  {"kept as":<20} {"our return":>11} {"se":>6}')
   for c in checkpoints:
     role, ours = 'deleted', ''
@@ -669,8 +750,12 @@ def main(argv):
   if _EVAL_EPISODES.value < 1000:
     logging.warning('%d evaluation episodes: R_max needs >= 1000',
                     _EVAL_EPISODES.value)
+  measure_backend = _MEASURE_BACKEND.value or (
+      'mujoco' if trainer == 'mujoco_ppo' else 'mjx')
   env = locomotion.make_env(task)
-  problem = evaluate.cpu_batch_problem(env, _EVAL_EPISODES.value)
+  mjx_episodes = (_EVAL_EPISODES.value if measure_backend == 'mjx' else
+                  _MJX_CHECK_EPISODES.value)
+  problem = mjx_episodes and evaluate.cpu_batch_problem(env, mjx_episodes)
   if problem:
     raise app.UsageError(problem)
   versions = {p: _version(p) for p in ('jax', 'jaxlib', 'brax', 'mujoco',
@@ -696,7 +781,8 @@ def main(argv):
   if _PROGRESS_DIR.value:
     if trainer != 'ppo':
       raise app.UsageError('--progress_dir needs --trainer=ppo: brax\'s SAC '
-                           'cannot start from saved params')
+                           'cannot start from saved params, and mujoco_ppo '
+                           'runs in one process on a CPU')
     staging = os.path.abspath(os.path.join(_PROGRESS_DIR.value, task))
     os.makedirs(staging, exist_ok=True)
     progress = Progress(staging, dict(task=task, trainer=trainer, seed=seed,
@@ -719,7 +805,8 @@ def main(argv):
   recorder = CheckpointRecorder(
       staging, width=max(2, len(str(hp['num_evals'] - 2))),
       activation=ACTIVATION[trainer],
-      normalize=bool(hp.get('normalize_observations')), metadata=metadata,
+      normalize=(trainer == 'mujoco_ppo' or
+                 bool(hp.get('normalize_observations'))), metadata=metadata,
       t0=t0, time_limit_s=_TRAIN_TIME_LIMIT.value, previous=previous,
       step_offset=previous[-1].env_steps if previous else 0,
       on_saved=on_saved)
@@ -729,7 +816,7 @@ def main(argv):
                                              metadata['device'])
     try:
       train_checkpoints(env, trainer, train_hp, segment_seed, recorder,
-                        staging, brax_save_dir, brax_restore)
+                        staging, brax_save_dir, brax_restore, task=task)
     except TrainingTimeUp as stop:
       print(stop, flush=True)
   train_s = time.perf_counter() - t0
@@ -748,14 +835,26 @@ def main(argv):
   medium_index = choose_medium(checkpoints)
   medium, expert = checkpoints[medium_index], checkpoints[-1]
   t1 = time.perf_counter()
-  measured = measure_returns(
-      env, {'medium': medium.policy, 'expert': expert.policy},
-      _EVAL_EPISODES.value, _EVAL_SEED.value)
+  to_measure = {'medium': medium.policy, 'expert': expert.policy}
+  mjx_check = None
+  if measure_backend == 'mjx':
+    measured = measure_returns(env, to_measure, _EVAL_EPISODES.value,
+                               _EVAL_SEED.value)
+    measured_by = 'imexbc_jax MJX evaluator, stochastic policy'
+  else:
+    measured = measure_returns_mujoco(task, to_measure, _EVAL_EPISODES.value,
+                                      _EVAL_SEED.value)
+    measured_by = ('C MuJoCo on the MJX env\'s model, sampled as the dataset '
+                   'generator samples, stochastic policy')
+    if _MJX_CHECK_EPISODES.value:
+      mjx_check = measure_returns(env, to_measure, _MJX_CHECK_EPISODES.value,
+                                  _EVAL_SEED.value)
   eval_s = time.perf_counter() - t1
 
   curve = [[c.env_steps, c.brax_return] for c in checkpoints]
   selection = {
-      'rule': 'brax eval return closest to a third of the last checkpoint\'s',
+      'rule': ('training-time eval return (brax\'s, or mujoco_ppo\'s C MuJoCo '
+               'episodes) closest to a third of the last checkpoint\'s'),
       'target_brax_return': expert.brax_return / 3.0,
       'checkpoint': medium_index,
       'curve_env_steps_brax_return': curve,
@@ -764,18 +863,24 @@ def main(argv):
   for name, c in (('medium', medium), ('expert', expert)):
     ours = {k: v for k, v in measured[name].items() if k != 'wall_s'}
     meta = dict(c.policy.metadata, role=name, measured_return=ours,
-                measured_by='imexbc_jax MJX evaluator, stochastic policy',
+                measured_by=measured_by,
                 training_stopped_at_time_limit=stopped_early,
                 final_training_env_steps=expert.env_steps, date=_now())
     if progress is not None:
       meta['training_segments'] = progress.state['segments']
     if name == 'medium':
       meta['selection'] = selection
+    if mjx_check is not None:
+      meta['mjx_check'] = {k: v for k, v in mjx_check[name].items()
+                           if k != 'wall_s'}
     named[name] = dataclasses.replace(c.policy, metadata=_json_ready(meta))
   install(task_dir, staging, checkpoints[:medium_index + 1], named)
   expert_sha = behaviour.content_sha256(named['expert'])
   entry = reference_entry(measured['expert'], expert_sha, trainer,
-                          expert.env_steps, seed, versions)
+                          expert.env_steps, seed, versions, measure_backend)
+  if mjx_check is not None:
+    entry['mjx_check'] = {k: v for k, v in mjx_check['expert'].items()
+                          if k != 'wall_s'}
   entry['training_stopped_at_time_limit'] = stopped_early
   train_lib.write_json_atomic(os.path.join(task_dir, 'reference_expert.json'),
                               _json_ready(entry))

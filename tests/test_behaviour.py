@@ -6,6 +6,7 @@ built, so the module runs in seconds.
 """
 
 import json
+import math
 import os
 import zipfile
 
@@ -331,3 +332,28 @@ def test_policies_dir_defaults_to_the_package(monkeypatch):
   assert behaviour.policies_dir() == os.path.join(package, 'policies')
   assert behaviour.policy_path('hopper', 'expert') == os.path.join(
       package, 'policies', 'hopper', 'expert.npz')
+
+
+@pytest.mark.parametrize('task', ['halfcheetah', 'hopper', 'walker2d'])
+def test_shipped_policies_match_their_references(task, monkeypatch):
+  """The package's policies: R_max belongs to the shipped expert (by hash),
+  comes from >= 1000 episodes and agrees with its MJX check; medium-replay's
+  checkpoints end at medium, whose return lies between them and the expert."""
+  monkeypatch.delenv('IMEXBC_POLICIES', raising=False)
+  directory = os.path.join(behaviour.policies_dir(), task)
+  expert = behaviour.load_policy(os.path.join(directory, 'expert.npz'))
+  medium = behaviour.load_policy(os.path.join(directory, 'medium.npz'))
+  with open(os.path.join(directory, 'reference_expert.json')) as f:
+    entry = json.load(f)
+  assert entry['policy_sha256'] == behaviour.content_sha256(expert)
+  assert entry['episodes'] >= 1000
+  check = entry['mjx_check']
+  assert abs(entry['mean'] - check['mean']) < 4 * math.hypot(entry['se'],
+                                                             check['se'])
+  replays = behaviour.replay_checkpoints(task)
+  assert len(replays) == medium.metadata['selection']['checkpoint'] + 1
+  last_replay = behaviour.load_policy(replays[-1])
+  np.testing.assert_array_equal(last_replay.kernels[0], medium.kernels[0])
+  steps = [behaviour.load_policy(p).metadata['env_steps'] for p in replays]
+  assert steps == sorted(steps) and len(set(steps)) == len(steps)
+  assert 0 < medium.metadata['measured_return']['mean'] < entry['mean']

@@ -180,7 +180,9 @@ def test_d4rl_normalized_score():
       pytest.approx(0.0, abs=1e-9))
 
 
-def test_generated_scores(monkeypatch):
+def test_generated_scores(monkeypatch, tmp_path):
+  # No shipped expert: the package's policies would give hopper an R_max.
+  monkeypatch.setenv('IMEXBC_POLICIES', str(tmp_path))
   random = {'mean': 10.0, 'se': 0.1, 'episodes': 1000}
   table = {'hopper': {'random': random, 'expert': None},
            'walker2d': {'random': random, 'expert': {'mean': 110.0}}}

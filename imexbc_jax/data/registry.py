@@ -198,8 +198,8 @@ def _policies_for(task: str, quality: str) -> list:
   if not paths:
     raise MissingPolicyError(
         f'{locomotion_name(task, quality)}: no {quality} behaviour policy for '
-        f'{task} ({wanted} is missing); train one on a GPU with '
-        f'experiments/train_behaviour_policies.py, or use '
+        f'{task} ({wanted} is missing); restore the package\'s, train one '
+        f'with experiments/train_behaviour_policies.py, or use '
         f'{locomotion_name(task, "random")} or a D4RL file', wanted)
   return [behaviour.load_policy(p) for p in paths]
 

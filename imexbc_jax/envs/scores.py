@@ -91,8 +91,10 @@ def _expert_reference(task: str) -> dict[str, Any] | None:
   """R_max shipped with the task's expert behaviour policy, if any.
 
   ``experiments/train_behaviour_policies.py`` writes it beside the policy
-  (``<policies>/<task>/reference_expert.json``), measured in MJX over >= 1000
-  episodes of the stochastic expert, the policy the expert data come from.
+  (``<policies>/<task>/reference_expert.json``), measured over >= 1000
+  episodes of the stochastic expert, the policy the expert data come from:
+  in MJX, or in C MuJoCo on the same model for policies trained on a CPU
+  (the entry's ``backend``).
   """
   from imexbc_jax.data import behaviour  # pylint: disable=g-import-not-at-top
   path = os.path.join(behaviour.policies_dir(), task, 'reference_expert.json')
