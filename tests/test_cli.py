@@ -104,9 +104,12 @@ BAD_INPUTS = [
 def test_bad_input_gives_one_line_and_no_output(files, args, message):
   args = [a.format(tmp=files) for a in args]
   workdir = files / 'out'
+  # An empty policies folder: the package ships every task's medium policy.
+  (files / 'no_policies').mkdir()
   result = _run([*args, f'--workdir={workdir}', '--steps=1000'
                  if not any(a.startswith('--steps') for a in args) else
-                 '--seeds=1'], files)
+                 '--seeds=1'], files,
+                {'IMEXBC_POLICIES': str(files / 'no_policies')})
   assert result.returncode == 2, result.stderr[-2000:]
   assert message in _error_line(result)
   assert not workdir.exists()
