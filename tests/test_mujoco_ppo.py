@@ -45,7 +45,7 @@ def test_gae_matches_the_papers_sum():
   ends = rng.random(shape) < 0.2
   adv, returns = mujoco_ppo.gae(jnp.asarray(rewards), jnp.asarray(values),
                                 jnp.asarray(next_values), jnp.asarray(ends),
-                                jnp.asarray(ends), 0.97, 0.9)
+                                0.97, 0.9)
   want = _gae_reference(rewards, values, next_values, ends, 0.97, 0.9)
   np.testing.assert_allclose(adv, want, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(returns, want + values, rtol=1e-5, atol=1e-5)

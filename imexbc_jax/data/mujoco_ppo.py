@@ -65,8 +65,7 @@ class _RunningStats:
   count: float = 1e-4  # A pseudo-count: the first batch dominates.
 
   def update(self, x: np.ndarray) -> None:
-    x = np.asarray(x, np.float64).reshape(-1, self.mean.shape[-1]) if (
-        self.mean.ndim) else np.asarray(x, np.float64).ravel()
+    x = np.asarray(x, np.float64).reshape((-1,) + self.mean.shape)
     n = x.shape[0]
     delta = x.mean(axis=0) - self.mean
     total = self.count + n
@@ -113,23 +112,20 @@ def gaussian_log_prob(u, loc, scale):
                  axis=-1)
 
 
-def gae(rewards, values, next_values, ends, terminals, discounting,
-        gae_lambda):
+def gae(rewards, values, next_values, ends, discounting, gae_lambda):
   """Generalised advantage estimates over a (T, E) rollout.
 
   Args:
     rewards: (T, E), with any truncation bootstrap already added.
     values: (T, E) V(s_t).
     next_values: (T, E) V(s_{t+1}); ignored where the episode ended.
-    ends: (T, E) bool, the episode ended at step t (terminal or cut).
-    terminals: (T, E) bool, it ended by termination (no bootstrap).
-      Cuts carry their bootstrap in ``rewards`` and are ends, not terminals.
+    ends: (T, E) bool, the episode ended at step t, by termination or by the
+      time limit: a cut carries its bootstrap in ``rewards`` already.
     discounting, gae_lambda: gamma and lambda.
 
   Returns:
     (advantages, returns), both (T, E): returns = advantages + values.
   """
-  del terminals  # Both kinds of end stop the bootstrap from next_values.
   live = 1.0 - ends.astype(values.dtype)
   deltas = rewards + discounting * live * next_values - values
 
@@ -286,8 +282,7 @@ def train(task: str, seed: int,
     next_values = _mlp(params['value'], (rollout['next_obs'] - mean) / std
                        )[..., 0]
     adv, returns = gae(rollout['rewards'], rollout['values'], next_values,
-                       rollout['ends'], rollout['terminals'], discounting,
-                       gae_lambda)
+                       rollout['ends'], discounting, gae_lambda)
     flat = {'norm_obs': norm, 'u': rollout['u'],
             'log_prob': rollout['log_prob'], 'advantages': adv,
             'returns': returns}
@@ -344,7 +339,7 @@ def train(task: str, seed: int,
     std = obs_stats.std.astype(np.float32)
     ret_std = float(ret_stats.std) if normalize_rewards else 1.0
     buf = {k: [] for k in ('obs', 'next_obs', 'u', 'log_prob', 'values',
-                           'rewards', 'ends', 'terminals')}
+                           'rewards', 'ends')}
     for _ in range(unroll_length):
       obs = envs.obs.astype(np.float32)
       eps = rng.standard_normal((num_envs, act_dim)).astype(np.float32)
@@ -366,8 +361,7 @@ def train(task: str, seed: int,
             value_of(params, next_obs[cut], mean, std))
       for name, x in (('obs', obs), ('next_obs', next_obs), ('u', u),
                       ('log_prob', log_prob), ('values', value),
-                      ('rewards', scaled), ('ends', ended),
-                      ('terminals', done)):
+                      ('rewards', scaled), ('ends', ended)):
         buf[name].append(np.asarray(x))
       if ended.any():
         finished.extend(episode_return[ended].tolist())
@@ -376,9 +370,8 @@ def train(task: str, seed: int,
         episode_step[restart] = 0
         episode_return[restart] = 0.0
         discounted[restart] = 0.0
-    rollout = {k: np.stack(v).astype(np.float32 if k not in ('ends',
-                                                             'terminals')
-                                     else bool) for k, v in buf.items()}
+    rollout = {k: np.stack(v).astype(bool if k == 'ends' else np.float32)
+               for k, v in buf.items()}
     key, k_update = jax.random.split(key)
     params, opt_state, info = update(params, opt_state, rollout, mean, std,
                                      k_update)
