@@ -313,6 +313,11 @@ def resolve_hparams(task: str, trainer: str, num_timesteps, num_evals,
     hp['num_evals'] = num_evals
   if 'activation' in hp['network']:
     raise app.UsageError('the activation is fixed to brax\'s default')
+  if trainer == 'mujoco_ppo':
+    try:
+      mujoco_ppo.check_hparams(hp)
+    except ValueError as e:
+      raise app.UsageError(f'--hparams: {e}') from None
   if hp['num_evals'] < 3:
     # Medium must be a trained checkpoint before the expert.
     raise app.UsageError('--num_evals must be >= 3 (2 trained checkpoints)')

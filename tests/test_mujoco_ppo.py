@@ -60,10 +60,8 @@ def _random_params(key, obs_dim=5, act_dim=2):
 
 
 def _as_policy(params, obs_dim):
-  layers = {f'hidden_{i}': {k: np.asarray(v) for k, v in layer.items()}
-            for i, layer in enumerate(params['policy'])}
-  return behaviour.from_brax(None, {'params': layers}, mujoco_ppo.ACTIVATION,
-                             mujoco_ppo.MIN_STD)
+  return mujoco_ppo.behaviour_policy(params['policy'], np.zeros(obs_dim),
+                                     np.ones(obs_dim))
 
 
 def test_clipped_loss_matches_numpy_and_the_saved_policy():
@@ -203,3 +201,23 @@ def test_script_writes_policies_measured_in_mujoco(tmp_path):
   assert entry['mean'] == pytest.approx(returns.mean(), rel=1e-12)
   assert entry['mean_length'] == pytest.approx(lengths.mean())
   assert not list(task_dir.glob('.training-*'))
+
+
+@pytest.mark.parametrize('hparams,message', [
+    ('num_minibatches=3', 'not a multiple of num_minibatches = 3'),
+    ('policy_hidden_layer_sizes=64xa', 'bad hidden layer sizes'),
+    ('num_envs=0', 'num_envs must be a positive integer'),
+])
+def test_script_rejects_bad_ppo_settings_in_one_line(tmp_path, hparams,
+                                                     message):
+  proc = subprocess.run(
+      [sys.executable,
+       os.path.join(REPO, 'experiments', 'train_behaviour_policies.py'),
+       '--task=hopper', '--trainer=mujoco_ppo', '--out_dir=out',
+       f'--hparams={hparams}'],
+      env=dict(subprocess_env(), PYTHONPATH=REPO), capture_output=True,
+      text=True, timeout=300, check=False, cwd=tmp_path)
+  assert proc.returncode != 0
+  assert message in proc.stderr.strip().splitlines()[-1]
+  assert 'Traceback' not in proc.stderr
+  assert not (tmp_path / 'out').exists()

@@ -31,6 +31,7 @@ Randomness: one NumPy generator (reset states, action noise), one JAX key
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 import time
 from typing import Any, Callable, Optional
@@ -194,14 +195,46 @@ def policy_returns(task: str, policy: behaviour.BehaviourPolicy,
 def layer_sizes(value) -> tuple[int, ...]:
   """Hidden sizes from a tuple, an int (one layer) or text like '64x64'
   (what a comma-separated flag can carry)."""
-  if isinstance(value, str):
-    value = tuple(int(v) for v in value.split('x'))
-  elif isinstance(value, int):
-    value = (value,)
-  sizes = tuple(int(v) for v in value)
+  try:
+    if isinstance(value, str):
+      value = value.split('x')
+    elif isinstance(value, int):
+      value = (value,)
+    sizes = tuple(int(v) for v in value)
+  except (TypeError, ValueError):
+    sizes = ()
   if not sizes or min(sizes) < 1:
-    raise ValueError(f'bad hidden layer sizes {value!r}')
+    raise ValueError(f'bad hidden layer sizes {value!r}: give positive '
+                     f'integers, e.g. 64x64')
   return sizes
+
+
+def check_hparams(hp: dict[str, Any]) -> None:
+  """Raises ValueError (one line) for settings :func:`train` cannot run."""
+  defaults = inspect.signature(train).parameters
+  get = lambda k: hp.get(k, defaults[k].default)
+  for name in ('num_timesteps', 'num_envs', 'unroll_length',
+               'num_minibatches', 'num_updates_per_batch',
+               'num_eval_episodes'):
+    if not isinstance(get(name), int) or get(name) < 1:
+      raise ValueError(f'{name} must be a positive integer, not '
+                       f'{get(name)!r}')
+  per_iteration = get('num_envs') * get('unroll_length')
+  if per_iteration % get('num_minibatches'):
+    raise ValueError(f'num_envs * unroll_length = {per_iteration} is not a '
+                     f'multiple of num_minibatches = '
+                     f'{get("num_minibatches")}')
+  layer_sizes(get('policy_hidden_layer_sizes'))
+  layer_sizes(get('value_hidden_layer_sizes'))
+
+
+def behaviour_policy(policy_layers, obs_mean, obs_std
+                     ) -> behaviour.BehaviourPolicy:
+  """The policy MLP and normaliser as the saved behaviour policy."""
+  layers = {f'hidden_{i}': {k: np.asarray(v) for k, v in layer.items()}
+            for i, layer in enumerate(policy_layers)}
+  return behaviour.from_brax(_Normaliser(obs_mean, obs_std),
+                             {'params': layers}, ACTIVATION, MIN_STD)
 
 
 class _Normaliser:
@@ -235,6 +268,13 @@ def train(task: str, seed: int,
   std})`` from ``num_eval_episodes`` episodes of the stochastic policy in C
   MuJoCo (a fresh seed per evaluation).
   """
+  check_hparams(dict(num_timesteps=num_timesteps, num_envs=num_envs,
+                     unroll_length=unroll_length,
+                     num_minibatches=num_minibatches,
+                     num_updates_per_batch=num_updates_per_batch,
+                     num_eval_episodes=num_eval_episodes,
+                     policy_hidden_layer_sizes=policy_hidden_layer_sizes,
+                     value_hidden_layer_sizes=value_hidden_layer_sizes))
   spec = generate.task_spec(task)
   policy_hidden_layer_sizes = layer_sizes(policy_hidden_layer_sizes)
   value_hidden_layer_sizes = layer_sizes(value_hidden_layer_sizes)
@@ -242,17 +282,14 @@ def train(task: str, seed: int,
   per_iteration = num_envs * unroll_length
   iterations = total // per_iteration
   every = iterations // max(num_evals - 1, 1)
-  if per_iteration % num_minibatches:
-    raise ValueError(f'num_envs * unroll_length = {per_iteration} is not a '
-                     f'multiple of num_minibatches = {num_minibatches}')
   rng = np.random.default_rng(seed)
   key = jax.random.PRNGKey(seed)
   key, k_pol, k_val = jax.random.split(key, 3)
   obs_dim, act_dim = spec.obs_size, spec.nu
   params = {
-      'policy': _mlp_init(k_pol, (obs_dim,) + tuple(policy_hidden_layer_sizes)
+      'policy': _mlp_init(k_pol, (obs_dim,) + policy_hidden_layer_sizes
                           + (2 * act_dim,), last_scale=0.01),
-      'value': _mlp_init(k_val, (obs_dim,) + tuple(value_hidden_layer_sizes)
+      'value': _mlp_init(k_val, (obs_dim,) + value_hidden_layer_sizes
                          + (1,), last_scale=1.0),
   }
   updates_total = iterations * num_updates_per_batch * num_minibatches
@@ -315,10 +352,8 @@ def train(task: str, seed: int,
     std = obs_stats.std.astype(np.float32)
     layers = {f'hidden_{i}': {k: np.asarray(v) for k, v in layer.items()}
               for i, layer in enumerate(params['policy'])}
-    normaliser = _Normaliser(mean, std)
-    policy_params_fn(step, None, (normaliser, {'params': layers}))
-    policy = behaviour.from_brax(normaliser, {'params': layers}, ACTIVATION,
-                                 MIN_STD)
+    policy_params_fn(step, None, (_Normaliser(mean, std), {'params': layers}))
+    policy = behaviour_policy(params['policy'], mean, std)
     returns, _ = policy_returns(task, policy, num_eval_episodes,
                                 seed=[seed, 1, step])
     progress_fn(step, {'eval/episode_reward': float(returns.mean()),
