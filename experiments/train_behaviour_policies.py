@@ -22,8 +22,11 @@ run never mixes with the files of an earlier one. Every file is replaced
 atomically.
 
 Medium is the checkpoint whose brax evaluation return (stochastic policy, the
-same estimator for every checkpoint and the expert) is closest to a third of
-the last checkpoint's; the untrained step-0 policy is not a checkpoint here.
+same estimator for every checkpoint and the expert) is closest to
+--medium_fraction of the last checkpoint's: a third (D4RL's definition) for
+halfcheetah and hopper, two thirds for walker2d, where D4RL's own medium
+stands (see MEDIUM_FRACTION); the untrained step-0 policy is not a checkpoint
+here.
 
 Usage (one task per call):
   PYTHONPATH=. python experiments/train_behaviour_policies.py --task=hopper \
@@ -170,6 +173,13 @@ HPARAMS: dict[tuple[str, str], dict[str, Any]] = {
     ('halfcheetah', 'mujoco_ppo'): dict(num_timesteps=6_000_000,
                                         num_evals=75),
 }
+# Medium's target, a fraction of the expert's training-time return. D4RL
+# describes medium as about a third of the expert. Behaviour cloning, which
+# scores near the data's own level, gets 40.8 on halfcheetah-medium-v2 and
+# 36.9 on hopper-medium-v2 but 66.4 on walker2d-medium-v2 (robomimic v0.2
+# docs, "D4RL Results"): D4RL's walker2d medium stands near two thirds, and
+# issue 4 asks for 50-80. A third of our walker2d expert gave data at 32.6.
+MEDIUM_FRACTION = {'halfcheetah': 1 / 3, 'hopper': 1 / 3, 'walker2d': 2 / 3}
 _BRAX = 'google/brax notebooks/training.ipynb @ 0b96d056'
 _PLAYGROUND = ('google-deepmind/mujoco_playground mujoco_playground/config/'
                'dm_control_suite_params.py @ d5e6b475')
@@ -232,6 +242,10 @@ _MJX_CHECK_EPISODES = flags.DEFINE_integer(
     'mjx_check_episodes', 0, 'With --measure_backend=mujoco: also measure '
     'medium and expert over this many MJX episodes, recorded in their '
     'metadata, to show the two backends agree.')
+_MEDIUM_FRACTION = flags.DEFINE_float(
+    'medium_fraction', None, 'Medium is the checkpoint whose training-time '
+    'return is closest to this fraction of the expert\'s (default: '
+    'MEDIUM_FRACTION of the task, 1/3 or, for walker2d, 2/3).')
 _HPARAMS = flags.DEFINE_list(
     'hparams', [], 'Overrides of the table, key=value (Python literals), '
     'e.g. num_envs=8,num_eval_envs=4; network.<key>=value for the network.')
@@ -601,10 +615,10 @@ def train_checkpoints(env, trainer: str, hp: dict[str, Any], seed: int,
                progress_fn=progress, checkpoint_logdir=logdir, **kwargs)
 
 
-def choose_medium(checkpoints: list[Checkpoint]) -> int:
-  """D4RL's medium: the checkpoint closest to a third of the expert (the
+def choose_medium(checkpoints: list[Checkpoint], fraction: float) -> int:
+  """D4RL's medium: the checkpoint closest to ``fraction`` of the expert (the
   last), by brax's evaluation return; the expert itself is excluded."""
-  target = checkpoints[-1].brax_return / 3.0
+  target = checkpoints[-1].brax_return * fraction
   candidates = checkpoints[:-1]
   return min(candidates, key=lambda c: abs(c.brax_return - target)).index
 
@@ -752,6 +766,11 @@ def main(argv):
   task, trainer, seed = _TASK.value, _TRAINER.value, _SEED.value
   hp = resolve_hparams(task, trainer, _NUM_TIMESTEPS.value, _NUM_EVALS.value,
                        _HPARAMS.value)
+  medium_fraction = (MEDIUM_FRACTION[task] if _MEDIUM_FRACTION.value is None
+                     else _MEDIUM_FRACTION.value)
+  if not 0 < medium_fraction < 1:
+    raise app.UsageError(f'--medium_fraction must be in (0, 1), got '
+                         f'{medium_fraction}')
   if _EVAL_EPISODES.value < 1000:
     logging.warning('%d evaluation episodes: R_max needs >= 1000',
                     _EVAL_EPISODES.value)
@@ -768,6 +787,7 @@ def main(argv):
   metadata = {
       'task': task, 'trainer': trainer, 'seed': seed,
       'hyper_parameters': hp,
+      'medium_fraction': medium_fraction,
       'hyper_parameter_source': SOURCES[(task, trainer)],
       'command': shlex.join(sys.argv),
       'device': jax.devices()[0].device_kind,
@@ -837,7 +857,7 @@ def main(argv):
     raise RuntimeError(f'only {len(checkpoints)} checkpoints were recorded; '
                        f'staged files are in {staging}')
 
-  medium_index = choose_medium(checkpoints)
+  medium_index = choose_medium(checkpoints, medium_fraction)
   medium, expert = checkpoints[medium_index], checkpoints[-1]
   t1 = time.perf_counter()
   to_measure = {'medium': medium.policy, 'expert': expert.policy}
@@ -859,8 +879,10 @@ def main(argv):
   curve = [[c.env_steps, c.brax_return] for c in checkpoints]
   selection = {
       'rule': ('training-time eval return (brax\'s, or mujoco_ppo\'s C MuJoCo '
-               'episodes) closest to a third of the last checkpoint\'s'),
-      'target_brax_return': expert.brax_return / 3.0,
+               'episodes) closest to medium_fraction of the last '
+               'checkpoint\'s'),
+      'medium_fraction': medium_fraction,
+      'target_brax_return': expert.brax_return * medium_fraction,
       'checkpoint': medium_index,
       'curve_env_steps_brax_return': curve,
   }

@@ -21,6 +21,7 @@ from brax.training.agents.ppo import networks as ppo_networks
 from brax.training.agents.sac import networks as sac_networks
 
 from imexbc_jax.data import behaviour
+from imexbc_jax.envs import scores
 
 OBS_DIM, ACT_DIM = 11, 3  # hopper's.
 # Our NumPy forward pass (float64) against brax's float32 one: ~1e-6 apart.
@@ -357,3 +358,17 @@ def test_shipped_policies_match_their_references(task, monkeypatch):
   steps = [behaviour.load_policy(p).metadata['env_steps'] for p in replays]
   assert steps == sorted(steps) and len(set(steps)) == len(steps)
   assert 0 < medium.metadata['measured_return']['mean'] < entry['mean']
+  # Medium is the trained checkpoint nearest its fraction of the expert on
+  # the training curve, and its measured return lies at D4RL's medium level
+  # for the task (issue 4: 30-60 halfcheetah and hopper, 50-80 walker2d).
+  selection = medium.metadata['selection']
+  curve = [r for _, r in selection['curve_env_steps_brax_return']]
+  target = selection['medium_fraction'] * curve[-1]
+  assert selection['target_brax_return'] == pytest.approx(target)
+  nearest = min(range(len(curve) - 1), key=lambda i: abs(curve[i] - target))
+  assert selection['checkpoint'] == nearest
+  reference = scores.reference_returns(task, 'generated')
+  level = 100 * ((medium.metadata['measured_return']['mean'] - reference.r_min)
+                 / (reference.r_max - reference.r_min))
+  low, high = (50, 80) if task == 'walker2d' else (30, 60)
+  assert low <= level <= high, level

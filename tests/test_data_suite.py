@@ -187,6 +187,35 @@ def test_corrupted_cache_file_is_regenerated_not_used(suite, capsys):
   assert registry.cache_problem(path) is None
 
 
+def test_cache_made_from_replaced_policies_is_regenerated(suite, capsys):
+  """A retrained expert makes its cached data, and the medium-expert file
+  built from it, stale: both are remade, not used."""
+  old_both = _file_bytes(registry.resolve('hopper-medium-expert-mjx-v0').path)
+  medium_path = registry.resolve('hopper-medium-mjx-v0').path
+  medium_bytes = _file_bytes(medium_path)
+  retrained = _policy(2, env_steps=900, scale=2.0)
+  behaviour.save_policy(behaviour.policy_path('hopper', 'expert'), retrained)
+  capsys.readouterr()
+  for name in ('hopper-expert-mjx-v0', 'hopper-medium-expert-mjx-v0'):
+    with pytest.raises(DatasetError, match='other behaviour policies'):
+      registry.resolve(name, generate_if_missing=False)
+  info = registry.resolve('hopper-medium-expert-mjx-v0')
+  err = capsys.readouterr().err
+  assert 'hopper-expert-mjx-v0.hdf5 is unusable (it was made from other' in err
+  assert ('hopper-medium-expert-mjx-v0.hdf5 is unusable (its medium or '
+          'expert part has been remade since' in err)
+  _, expert_attrs = _read(registry.resolve('hopper-expert-mjx-v0').path)
+  assert expert_attrs['policy_sha256'] == behaviour.content_sha256(retrained)
+  assert _file_bytes(medium_path) == medium_bytes  # Its policy is unchanged.
+  both, attrs = _read(info.path)
+  assert attrs['policy_sha256'].split(',')[1] == expert_attrs['policy_sha256']
+  assert _file_bytes(info.path) != old_both
+  assert registry.cache_problem(info.path) is None
+  # Now current: a further resolve reuses every file.
+  registry.resolve('hopper-medium-expert-mjx-v0')
+  assert 'unusable' not in capsys.readouterr().err
+
+
 def test_missing_policy_is_one_clear_error(suite):
   with pytest.raises(DatasetError) as e:
     registry.resolve('walker2d-medium-mjx-v0')

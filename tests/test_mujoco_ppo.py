@@ -190,7 +190,10 @@ def test_script_writes_policies_measured_in_mujoco(tmp_path):
   assert expert.metadata['trainer'] == 'mujoco_ppo'
   assert expert.metadata['final_training_env_steps'] == 256
   assert expert.metadata['measured_by'].startswith('C MuJoCo')
-  assert medium.metadata['selection']['checkpoint'] < 3
+  selection = medium.metadata['selection']
+  assert selection['checkpoint'] < 3
+  assert selection['medium_fraction'] == pytest.approx(1 / 3)  # hopper's.
+  assert expert.metadata['medium_fraction'] == selection['medium_fraction']
   replays = sorted(p.name for p in task_dir.glob('replay_*.npz'))
   assert len(replays) == medium.metadata['selection']['checkpoint'] + 1
   entry = json.loads((task_dir / 'reference_expert.json').read_text())
@@ -203,18 +206,17 @@ def test_script_writes_policies_measured_in_mujoco(tmp_path):
   assert not list(task_dir.glob('.training-*'))
 
 
-@pytest.mark.parametrize('hparams,message', [
-    ('num_minibatches=3', 'not a multiple of num_minibatches = 3'),
-    ('policy_hidden_layer_sizes=64xa', 'bad hidden layer sizes'),
-    ('num_envs=0', 'num_envs must be a positive integer'),
+@pytest.mark.parametrize('flag,message', [
+    ('--hparams=num_minibatches=3', 'not a multiple of num_minibatches = 3'),
+    ('--hparams=policy_hidden_layer_sizes=64xa', 'bad hidden layer sizes'),
+    ('--hparams=num_envs=0', 'num_envs must be a positive integer'),
+    ('--medium_fraction=1.5', '--medium_fraction must be in (0, 1)'),
 ])
-def test_script_rejects_bad_ppo_settings_in_one_line(tmp_path, hparams,
-                                                     message):
+def test_script_rejects_bad_ppo_settings_in_one_line(tmp_path, flag, message):
   proc = subprocess.run(
       [sys.executable,
        os.path.join(REPO, 'experiments', 'train_behaviour_policies.py'),
-       '--task=hopper', '--trainer=mujoco_ppo', '--out_dir=out',
-       f'--hparams={hparams}'],
+       '--task=hopper', '--trainer=mujoco_ppo', '--out_dir=out', flag],
       env=dict(subprocess_env(), PYTHONPATH=REPO), capture_output=True,
       text=True, timeout=300, check=False, cwd=tmp_path)
   assert proc.returncode != 0

@@ -6,8 +6,9 @@
   imexbc-data info PATH_OR_NAME                         # size, episodes, returns
 
 The cache is ``$IMEXBC_DATA`` (default ``~/.cache/imexbc_jax/datasets``); a
-cached file whose sha256 no longer matches the one recorded when it was made
-is regenerated, never used. Errors are one ``imexbc-data: error:`` line and a
+cached file whose sha256 no longer matches the one recorded when it was made,
+or that was made from behaviour policies other than the installed ones, is
+regenerated, never used. Errors are one ``imexbc-data: error:`` line and a
 non-zero exit status.
 """
 

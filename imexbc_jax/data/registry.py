@@ -88,32 +88,57 @@ def write_checksum(path: str) -> str:
   return digest
 
 
-def cache_problem(path: str) -> Optional[str]:
-  """Why a cached file can't be used (None if its checksum holds).
+# What a cached file's attrs must equal to be the dataset the installed
+# policies make now, and what a mismatch means.
+_STALE = {
+    'policy_sha256': 'it was made from other behaviour policies than the '
+                     'installed ones',
+    'parts_sha256': 'its medium or expert part has been remade since',
+}
+
+
+def recorded_sha256(path: str) -> str:
+  """The sha256 in ``path``'s checksum file ('' if it has none)."""
+  if not os.path.exists(checksum_path(path)):
+    return ''
+  with open(checksum_path(path)) as f:
+    return (f.read().split() or [''])[0]
+
+
+def cache_problem(path: str,
+                  expected_attrs: Optional[dict[str, str]] = None
+                  ) -> Optional[str]:
+  """Why a cached file can't be used (None if it can).
 
   The data file is written first and its checksum second, so a missing
   checksum means the caching run stopped in between, or the file did not
-  come from this cache.
+  come from this cache. A file whose checksum holds is still stale if one of
+  ``expected_attrs`` differs: the behaviour policies were retrained (a new
+  policy_sha256), or a medium-expert's parts were remade.
   """
   if not os.path.exists(checksum_path(path)):
     return 'it has no checksum file'
-  with open(checksum_path(path)) as f:
-    recorded = f.read().split()[:1]
-  if recorded != [file_sha256(path)]:
+  if recorded_sha256(path) != file_sha256(path):
     return 'its sha256 does not match the recorded one (corrupted)'
+  for key, wanted in (expected_attrs or {}).items():
+    if _attr(path, key) != wanted:
+      return f'{_STALE[key]}: {key} differs'
   return None
 
 
-def _cached_or_generated(name: str, make, generate_if_missing: bool) -> str:
+def _cached_or_generated(name: str, make, generate_if_missing: bool,
+                         expected_attrs: Optional[dict[str, str]] = None
+                         ) -> str:
   """The cache path of a generated dataset, made with ``make`` if missing.
 
   A cached file is used only if its sha256 matches the one recorded when it
-  was made; otherwise it is regenerated. The generators write atomically, so
-  an interrupted run leaves no file.
+  was made and its ``expected_attrs`` hold (see ``cache_problem``);
+  otherwise it is regenerated. The generators write atomically, so an
+  interrupted run leaves no file.
   """
   path = os.path.join(data_dir(), name + '.hdf5')
   if os.path.exists(path):
-    problem = cache_problem(path)
+    problem = cache_problem(path, expected_attrs)
     if problem is None:
       return path
     if not generate_if_missing:
@@ -217,10 +242,18 @@ def _generated_locomotion(task: str, quality: str, generate_if_missing: bool,
       del progress  # Concatenation takes seconds.
       generate.concatenate_datasets(parts, path, _concatenation_attrs(
           task, parts))
+
+    # The parts' checksums were just verified against their files.
+    expected = {'parts_sha256': ','.join(recorded_sha256(p) for p in parts)}
   else:
     policies = _policies_for(task, quality)
     size = (MEDIUM_REPLAY_SIZE[task] if quality == 'medium-replay'
             else GENERATED_SIZE)
+    expected = {}
+    if policies:
+      from imexbc_jax.data import behaviour  # pylint: disable=g-import-not-at-top
+      expected['policy_sha256'] = ','.join(
+          behaviour.content_sha256(p) for p in policies)
 
     def make(path, progress):
       generate.generate_dataset(
@@ -228,7 +261,7 @@ def _generated_locomotion(task: str, quality: str, generate_if_missing: bool,
           num_transitions=size, seed=GENERATED_SEED, backend=backend,
           progress=progress)
 
-  return _cached_or_generated(name, make, generate_if_missing)
+  return _cached_or_generated(name, make, generate_if_missing, expected)
 
 
 def _concatenation_attrs(task: str, parts: list[str]) -> dict:
@@ -242,7 +275,7 @@ def _concatenation_attrs(task: str, parts: list[str]) -> dict:
                policy_sha256=','.join(_attr(p, 'policy_sha256')
                                       for p in parts),
                parts=','.join(os.path.basename(p) for p in parts),
-               parts_sha256=','.join(file_sha256(p) for p in parts))
+               parts_sha256=','.join(recorded_sha256(p) for p in parts))
   return attrs
 
 
