@@ -207,7 +207,7 @@ def test_cache_made_from_replaced_policies_is_regenerated(suite, capsys):
   _, expert_attrs = _read(registry.resolve('hopper-expert-mjx-v0').path)
   assert expert_attrs['policy_sha256'] == behaviour.content_sha256(retrained)
   assert _file_bytes(medium_path) == medium_bytes  # Its policy is unchanged.
-  both, attrs = _read(info.path)
+  _, attrs = _read(info.path)
   assert attrs['policy_sha256'].split(',')[1] == expert_attrs['policy_sha256']
   assert _file_bytes(info.path) != old_both
   assert registry.cache_problem(info.path) is None

@@ -195,7 +195,7 @@ def test_script_writes_policies_measured_in_mujoco(tmp_path):
   assert selection['medium_fraction'] == pytest.approx(1 / 3)  # hopper's.
   assert expert.metadata['medium_fraction'] == selection['medium_fraction']
   replays = sorted(p.name for p in task_dir.glob('replay_*.npz'))
-  assert len(replays) == medium.metadata['selection']['checkpoint'] + 1
+  assert len(replays) == selection['checkpoint'] + 1
   entry = json.loads((task_dir / 'reference_expert.json').read_text())
   assert entry['backend'] == 'mujoco' and entry['episodes'] == 16
   assert entry['policy_sha256'] == behaviour.content_sha256(expert)
