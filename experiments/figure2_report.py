@@ -60,8 +60,10 @@ def load_seed_scores(run_dir: str, up_to: int | None = None):
 
 
 _PART = re.compile(r'_seeds\d+-\d+$')
-# gpu_figure2.sh's FIGURE2_TAG for a --lambda_ variant, e.g. 'lambda1'.
+# gpu_figure2.sh's FIGURE2_TAG for a --lambda_ or --dice_alpha variant, e.g.
+# 'lambda1' or 'dicealpha0.01'.
 _LAMBDA_TAG = re.compile(r'lambda\d+(\.\d+)?')
+_DICE_ALPHA_TAG = re.compile(r'dicealpha\d+(\.\d+)?')
 
 
 def run_name(directory_name: str) -> str:
@@ -129,7 +131,8 @@ def label(name: str) -> tuple[str, str]:
   """'umaze_exbc_m10' -> ('umaze', 'ExBC M=10'); a trailing '_printed' marks
   a run with the value loss of eq. 15 as printed (--value_loss_form=printed,
   which every ExBC run before that flag used): 'ExBC M=10, printed eq. 15';
-  '_lambda1' marks a run with --lambda_=1: 'ExBC M=1, lambda=1'."""
+  '_lambda1' marks a run with --lambda_=1: 'ExBC M=1, lambda=1', and
+  '_dicealpha0.01' one with --dice_alpha=0.01."""
   parts = name.split('_')
   maze, algo = parts[0], parts[1]
   text = {'exbc': 'ExBC', 'imbc': 'ImBC'}.get(algo, algo)
@@ -141,9 +144,11 @@ def label(name: str) -> tuple[str, str]:
       text += ', printed eq. 15'
     elif _LAMBDA_TAG.fullmatch(tag):
       text += f', lambda={tag[len("lambda"):]}'
+    elif _DICE_ALPHA_TAG.fullmatch(tag):
+      text += f', dice_alpha={tag[len("dicealpha"):]}'
     else:
       raise ValueError(f'{name}: cannot read the run name (MAZE_ALGO[_mM]'
-                       f'[_printed][_lambdaX][_seedsA-B])')
+                       f'[_printed][_lambdaX][_dicealphaX][_seedsA-B])')
   return maze, text
 
 

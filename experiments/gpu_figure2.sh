@@ -21,7 +21,7 @@
 # be given in FIGURE2_FLAGS; FIGURE2_TAG (letters, digits, '.') then names
 # the runs MAZE_ALGO[_mM]_TAG[_seedsA-B], so that a variant (e.g.
 # FIGURE2_TAG=lambda1 with --lambda_=1) never resumes or skips the protocol's
-# run; figure2_report.py labels the tags 'printed' and 'lambdaX'.
+# run; figure2_report.py labels the tags 'printed', 'lambdaX' and 'dicealphaX'.
 # FIGURE2_MPS=1 starts all the RUNs at once, as separate processes sharing
 # the GPU through CUDA MPS (gpu_concurrency_probe.sh measures whether that
 # beats one program), each with the whole call's time limit.

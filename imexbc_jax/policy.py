@@ -32,6 +32,7 @@ class LoadedRun(NamedTuple):
   actor_params: Any     # seed-stacked (leading axis S)
   obs_dim: int
   act_dim: int
+  states: Any           # the whole seed-stacked train state (diagnostics)
 
 
 def _algo_config(module, values: dict):
@@ -43,7 +44,7 @@ def _algo_config(module, values: dict):
 
 
 def load_run(workdir: str, step: Optional[int] = None) -> LoadedRun:
-  """Restores a run's actor parameters (all seeds) from its checkpoint.
+  """Restores a run (all seeds: the state and its actor) from its checkpoint.
 
   Args:
     workdir: a ``--workdir`` of ``imexbc-train``.
@@ -90,7 +91,7 @@ def load_run(workdir: str, step: Optional[int] = None) -> LoadedRun:
     checkpointer.close()
   return LoadedRun(config=config, algorithm=algorithm, step=step,
                    actor_params=algorithm.actor_params(states),
-                   obs_dim=obs_dim, act_dim=act_dim)
+                   obs_dim=obs_dim, act_dim=act_dim, states=states)
 
 
 def numpy_policy(workdir: str, seed: int = 0,

@@ -384,3 +384,59 @@ def test_maze_rollout_cells_reports_every_reset_cell(straight_run):
   assert wrong.returncode == 1 and 'start (' not in wrong.stdout
   errors = [l for l in wrong.stderr.splitlines() if 'error:' in l]
   assert len(errors) == 1 and 'maze2d-umaze' in errors[0], wrong.stderr
+
+
+def test_mis_weight_stats_match_the_papers_weights(straight_run, data_file,
+                                                   tmp_path):
+  # experiments/mis_weight_stats.py on a tiny ExBC run, against eq. 14 in
+  # NumPy over the heads applied one by one.
+  import re  # pylint: disable=g-import-not-at-top
+  from imexbc_jax import networks  # pylint: disable=g-import-not-at-top
+  from imexbc_jax import policy  # pylint: disable=g-import-not-at-top
+  from imexbc_jax.data import d4rl  # pylint: disable=g-import-not-at-top
+  workdir = tmp_path / 'exbc'
+  trained = _run([f'--dataset={data_file}', '--env=maze2d-umaze', *TINY,
+                  '--algo=exbc', '--mis_heads=3', f'--workdir={workdir}'],
+                 tmp_path)
+  assert trained.returncode == 0, trained.stderr[-3000:]
+  result = _run_experiment('mis_weight_stats.py',
+                           [f'--workdir={workdir}', '--rows=5000'], tmp_path)
+  assert result.returncode == 0, result.stderr[-3000:]
+  rows = re.findall(r'^\| (\d+) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| '
+                    r'([\d.]+) \|$', result.stdout, re.M)
+  assert [int(r[0]) for r in rows] == [0, 1], result.stdout
+
+  run = policy.load_run(str(workdir))
+  config = run.algorithm.config
+  data = d4rl.load_d4rl(data_file)  # 2000 rows: --rows=5000 takes them all
+  r = np.asarray(data.rewards, np.float64)
+  d = np.asarray(data.dones, np.float64)
+  head = networks.StateScalar(config.hidden_dims)
+  for seed, row in enumerate(rows):
+    w_heads = []
+    for k in range(config.mis_heads):
+      params = jax.tree_util.tree_map(lambda x: x[seed, k],  # pylint: disable=cell-var-from-loop
+                                      run.states.value_params)
+      v = np.asarray(head.apply(params, data.observations), np.float64)
+      v_next = np.asarray(head.apply(params, data.next_observations),
+                          np.float64)
+      adv = r + config.gamma * (1 - d) * v_next - v
+      w_heads.append(np.exp(np.minimum(adv / config.dice_alpha - 1,
+                                       config.max_weight_exponent)))
+    w = np.mean(w_heads, axis=0)
+    # The cap binds on these random rewards, as it would on a maze's goal.
+    assert w.max() == pytest.approx(np.exp(config.max_weight_exponent),
+                                    rel=0.05)
+    heaviest = np.sort(w)[::-1][:len(w) // 100]
+    expected = [w.mean(), w[r > 0].sum() / w.sum(), heaviest.sum() / w.sum(),
+                w.sum() ** 2 / (w ** 2).sum() / len(w)]
+    np.testing.assert_allclose([float(x) for x in row[1:]], expected,
+                               rtol=2e-3, atol=1e-4)
+  # An ImBC run has no value heads: one error line, no table.
+  cwd, imbc_dir = straight_run
+  refused = _run_experiment('mis_weight_stats.py', [f'--workdir={imbc_dir}'],
+                            cwd)
+  assert refused.returncode == 1 and '| seed |' not in refused.stdout
+  errors = [l for l in refused.stderr.splitlines() if 'error:' in l]
+  assert len(errors) == 1 and 'only in --algo=exbc' in errors[0], (
+      refused.stderr)

@@ -68,6 +68,8 @@ def test_statistics_match_numpy(tmp_path):
       'medium', 'ExBC M=1, lambda=1')
   assert figure2_report.label('medium_imbc_lambda0.9') == (
       'medium', 'ImBC, lambda=0.9')
+  assert figure2_report.label('medium_exbc_m10_dicealpha0.01') == (
+      'medium', 'ExBC M=10, dice_alpha=0.01')
   with pytest.raises(ValueError, match='cannot read the run name'):
     figure2_report.label('medium_exbc_m1_lambda')
 
