@@ -14,6 +14,7 @@ more heads is for (paper, section 4.2):
 Used for "MIS weights on medium" in BUILD_NOTES.md.
 """
 
+import json
 import os
 import sys
 
@@ -50,11 +51,18 @@ def weight_statistics(weights: np.ndarray, rewarded: np.ndarray) -> dict:
 
 def main(argv):
   del argv
+  # The algorithm first, so that another method's run is refused before its
+  # checkpoint is restored; load_run names any other problem.
+  try:
+    with open(os.path.join(_WORKDIR.value, 'config.json')) as f:
+      algo = json.load(f).get('algo')
+  except (OSError, ValueError, AttributeError):
+    algo = None
+  if algo not in (None, 'exbc'):
+    sys.exit(f'mis_weight_stats.py: error: --workdir holds an --algo={algo} '
+             f'run; MIS weights exist only in --algo=exbc runs')
   try:
     run = policy.load_run(_WORKDIR.value)
-    if run.config['algo'] != 'exbc':
-      raise ValueError(f'--workdir holds an --algo={run.config["algo"]} run; '
-                       f'MIS weights exist only in --algo=exbc runs')
     path = run.config.get('dataset_path')
     source = path if path and os.path.exists(path) else run.config['dataset']
     dataset = registry.load(registry.resolve(source, run.config['task']))
