@@ -44,7 +44,6 @@ def weight_statistics(weights: np.ndarray, rewarded: np.ndarray) -> dict:
   heaviest = np.sort(weights)[::-1][:max(1, int(HEAVIEST * len(weights)))]
   return dict(mean=weights.mean(),
               rewarded_share=weights[rewarded].sum() / total,
-              rewarded_rows=rewarded.mean(),
               heaviest_share=heaviest.sum() / total,
               ess_fraction=total ** 2 / np.square(weights).sum() / len(weights))
 
