@@ -18,10 +18,11 @@
 # Every run's summary.json, eval.csv, metrics.csv (the losses and weights per
 # chunk) and config.json, and the log, come back in
 # $OUT/figure2.tar.gz (also packed every 30 s). Extra flags for every run can
-# be given in FIGURE2_FLAGS; FIGURE2_TAG (letters, digits, '.') then names
-# the runs MAZE_ALGO[_mM]_TAG[_seedsA-B], so that a variant (e.g.
-# FIGURE2_TAG=lambda1 with --lambda_=1) never resumes or skips the protocol's
-# run; figure2_report.py labels the tags 'printed', 'lambdaX' and 'dicealphaX'.
+# be given in FIGURE2_FLAGS; FIGURE2_TAG (letters, digits, '.', with '_'
+# between tags) then names the runs MAZE_ALGO[_mM]_TAG[_seedsA-B], so that a
+# variant (e.g. FIGURE2_TAG=lambda1 with --lambda_=1) never resumes or skips
+# the protocol's run; figure2_report.py labels the tags 'printed', 'lambdaX'
+# and 'dicealphaX', alone or joined (lambda0_dicealpha0.01).
 # FIGURE2_MPS=1 starts all the RUNs at once, as separate processes sharing
 # the GPU through CUDA MPS (gpu_concurrency_probe.sh measures whether that
 # beats one program), each with the whole call's time limit.
@@ -29,9 +30,10 @@ set -uo pipefail
 start=$SECONDS
 # Checked before the set-up, which installs wheels on the device.
 tag=${FIGURE2_TAG:-}
-if [[ -n "$tag" && ! "$tag" =~ ^[A-Za-z0-9.]+$ ]]; then
+if [[ -n "$tag" && ! "$tag" =~ ^[A-Za-z0-9.]+(_[A-Za-z0-9.]+)*$ ]]; then
   echo "gpu_figure2.sh: error: FIGURE2_TAG='$tag' may hold only letters," \
-    "digits and '.'; e.g. FIGURE2_TAG=lambda1" >&2
+    "digits and '.', with '_' between tags; e.g. FIGURE2_TAG=lambda1 or" \
+    "lambda0_dicealpha0.01" >&2
   exit 1
 fi
 source experiments/device_setup.sh || exit 1

@@ -119,6 +119,12 @@ def test_figure2_tag_names_the_runs_and_a_bad_tag_is_one_clear_error(
       cwd=tmp_path, capture_output=True, text=True, timeout=60, check=False,
       env=dict(env, FIGURE2_TAG='lambda1'))
   assert '== medium_exbc_m1_lambda1_seeds0-4: not started' in tagged.stdout
+  joined = subprocess.run(
+      ['bash', 'experiments/gpu_figure2.sh', '1000', 'medium:exbc:1'],
+      cwd=tmp_path, capture_output=True, text=True, timeout=60, check=False,
+      env=dict(env, FIGURE2_TAG='lambda0_dicealpha0.01'))
+  assert ('== medium_exbc_m1_lambda0_dicealpha0.01: not started'
+          in joined.stdout)
   bad = subprocess.run(
       ['bash', 'experiments/gpu_figure2.sh', '1000', 'medium:exbc:1'],
       cwd=tmp_path, capture_output=True, text=True, timeout=60, check=False,
@@ -126,7 +132,15 @@ def test_figure2_tag_names_the_runs_and_a_bad_tag_is_one_clear_error(
   assert bad.returncode == 1
   assert bad.stderr.strip().splitlines() == [
       "gpu_figure2.sh: error: FIGURE2_TAG='lambda 1/x' may hold only "
-      "letters, digits and '.'; e.g. FIGURE2_TAG=lambda1"]
+      "letters, digits and '.', with '_' between tags; e.g. "
+      "FIGURE2_TAG=lambda1 or lambda0_dicealpha0.01"]
+  # A tag may not start or end with '_', nor hold two in a row.
+  for bad_tag in ('_lambda1', 'lambda1_', 'lambda0__dicealpha0.01'):
+    refused = subprocess.run(
+        ['bash', 'experiments/gpu_figure2.sh', '1000', 'medium:exbc:1'],
+        cwd=tmp_path, capture_output=True, text=True, timeout=60,
+        check=False, env=dict(env, FIGURE2_TAG=bad_tag))
+    assert refused.returncode == 1, bad_tag
   # Neither call made a run directory, and the bad one logged nothing.
   root = tmp_path / 'runs' / 'figure2'
   assert not [p for p in root.iterdir() if p.is_dir()]

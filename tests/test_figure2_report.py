@@ -70,6 +70,8 @@ def test_statistics_match_numpy(tmp_path):
       'medium', 'ImBC, lambda=0.9')
   assert figure2_report.label('medium_exbc_m10_dicealpha0.01') == (
       'medium', 'ExBC M=10, dice_alpha=0.01')
+  assert figure2_report.label('medium_exbc_m1_lambda0_dicealpha0.01') == (
+      'medium', 'ExBC M=1, lambda=0, dice_alpha=0.01')
   with pytest.raises(ValueError, match='cannot read the run name'):
     figure2_report.label('medium_exbc_m1_lambda')
 
