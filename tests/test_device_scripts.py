@@ -141,7 +141,7 @@ def test_figure2_tag_names_the_runs_and_a_bad_tag_is_one_clear_error(
         cwd=tmp_path, capture_output=True, text=True, timeout=60,
         check=False, env=dict(env, FIGURE2_TAG=bad_tag))
     assert refused.returncode == 1, bad_tag
-  # Neither call made a run directory, and the bad one logged nothing.
+  # No call made a run directory, and the bad one logged nothing.
   root = tmp_path / 'runs' / 'figure2'
   assert not [p for p in root.iterdir() if p.is_dir()]
   assert 'lambda 1' not in (root / 'log.txt').read_text()
