@@ -132,7 +132,8 @@ def label(name: str) -> tuple[str, str]:
   a run with the value loss of eq. 15 as printed (--value_loss_form=printed,
   which every ExBC run before that flag used): 'ExBC M=10, printed eq. 15';
   '_lambda1' marks a run with --lambda_=1: 'ExBC M=1, lambda=1', and
-  '_dicealpha0.01' one with --dice_alpha=0.01."""
+  '_dicealpha0.01' one with --dice_alpha=0.01; tags may follow one another
+  ('_lambda0_dicealpha0.01': 'lambda=0, dice_alpha=0.01')."""
   parts = name.split('_')
   maze, algo = parts[0], parts[1]
   text = {'exbc': 'ExBC', 'imbc': 'ImBC'}.get(algo, algo)

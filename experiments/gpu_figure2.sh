@@ -56,7 +56,9 @@ fi
 pack() { (cd "$root" && tar czf "$OUT/.figure2.tar.gz" log.txt */eval.csv \
   */metrics.csv */config.json $(ls */summary.json 2>/dev/null) 2>/dev/null \
   && mv "$OUT/.figure2.tar.gz" "$OUT/figure2.tar.gz"); }
-(while sleep 30; do pack; done) &
+# Detached from the script's stdout/stderr: otherwise its pending sleep keeps
+# the caller's pipes open for up to 30 s after the script has ended.
+(while sleep 30; do pack; done) > /dev/null 2>&1 &
 packer=$!
 # One run: trains, then leaves its exit status in $root/NAME.status.
 train_one() {
