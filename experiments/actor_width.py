@@ -12,7 +12,6 @@ tanh(mean) (the protocol's evaluation) and of sampled actions:
 Used for "Medium on the CPU" in BUILD_NOTES.md.
 """
 
-import os
 import sys
 
 from absl import app
@@ -24,7 +23,6 @@ import numpy as np
 from imexbc_jax import networks
 from imexbc_jax import policy
 from imexbc_jax import train
-from imexbc_jax.data import registry
 from imexbc_jax.envs import evaluate
 from imexbc_jax.envs import tasks
 
@@ -47,11 +45,7 @@ def main(argv):
     if algo not in TANH_GAUSSIAN:
       raise ValueError(f'--algo={algo} has no tanh-Gaussian actor; give a run '
                        f'of {", ".join(TANH_GAUSSIAN)}')
-    # The file the run read if it is still there, else its dataset name
-    # (which finds or makes a generated dataset).
-    path = run.config.get('dataset_path')
-    source = path if path and os.path.exists(path) else run.config['dataset']
-    dataset = registry.load(registry.resolve(source, run.config['task']))
+    dataset = policy.run_dataset(run)
   except (OSError, ValueError) as e:  # RunError and DatasetError included.
     sys.exit(f'actor_width.py: error: {e}')
   actor = networks.TanhGaussianActor(

@@ -27,7 +27,6 @@ import numpy as np
 from imexbc_jax import losses
 from imexbc_jax import networks
 from imexbc_jax import policy
-from imexbc_jax.data import registry
 
 _WORKDIR = flags.DEFINE_string('workdir', None, 'Run directory of an ExBC run.',
                                required=True)
@@ -62,9 +61,7 @@ def main(argv):
              f'run; MIS weights exist only in --algo=exbc runs')
   try:
     run = policy.load_run(_WORKDIR.value)
-    path = run.config.get('dataset_path')
-    source = path if path and os.path.exists(path) else run.config['dataset']
-    dataset = registry.load(registry.resolve(source, run.config['task']))
+    dataset = policy.run_dataset(run)
   except (OSError, ValueError) as e:  # RunError and DatasetError included.
     sys.exit(f'mis_weight_stats.py: error: {e}')
   config = run.algorithm.config

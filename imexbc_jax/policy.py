@@ -19,6 +19,8 @@ import numpy as np
 from imexbc_jax import algos
 from imexbc_jax import checkpoint as checkpoint_lib
 from imexbc_jax import train
+from imexbc_jax.data import registry
+from imexbc_jax.types import Dataset
 
 
 class RunError(ValueError):
@@ -92,6 +94,18 @@ def load_run(workdir: str, step: Optional[int] = None) -> LoadedRun:
   return LoadedRun(config=config, algorithm=algorithm, step=step,
                    actor_params=algorithm.actor_params(states),
                    obs_dim=obs_dim, act_dim=act_dim, states=states)
+
+
+def run_dataset(run: LoadedRun) -> Dataset:
+  """The dataset ``run`` trained on: the file it read if that is still there,
+  else its dataset name (which finds or makes a generated dataset).
+
+  Raises:
+    DatasetError (a ValueError) or OSError, with one line, as registry does.
+  """
+  path = run.config.get('dataset_path')
+  source = path if path and os.path.exists(path) else run.config['dataset']
+  return registry.load(registry.resolve(source, run.config['task']))
 
 
 def numpy_policy(workdir: str, seed: int = 0,
