@@ -1,6 +1,8 @@
 """Shared by the CLI tests: tiny D4RL-layout files and subprocess runs."""
 
+import json
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -53,3 +55,42 @@ def error_line(result, prog='imexbc-train'):
   lines = [l for l in result.stderr.splitlines() if f'{prog}: error:' in l]
   assert len(lines) == 1, result.stderr[-2000:]
   return lines[0]
+
+
+# Environment read when JAX is imported, so the one interpreter that runs every
+# case of run_module_cases must already have it.
+_IMPORT_TIME_ENV = ('JAX_', 'XLA_FLAGS')
+
+
+def run_module_cases(module, cases, tmp_dir, timeout=600):
+  """Like run_module for each (args, cwd, env_extra) of ``cases``, as one
+  interpreter that forks a fresh child per case (tests/cli_case_runner.py);
+  returns one CompletedProcess per case, in order."""
+  tmp_dir = pathlib.Path(tmp_dir)
+  specs, envs = [], []
+  for i, (args, cwd, env_extra) in enumerate(cases):
+    env = subprocess_env(cwd, env_extra)
+    envs.append({k: v for k, v in env.items()
+                 if k.startswith(_IMPORT_TIME_ENV)})
+    specs.append({'args': list(args), 'env': env, 'cwd': str(cwd),
+                  **{name: str(tmp_dir / f'case{i}.{name}')
+                     for name in ('stdout', 'stderr', 'returncode')}})
+  if any(e != envs[0] for e in envs):
+    raise ValueError('cases differ in JAX_*/XLA_FLAGS; run them apart')
+  cases_path = tmp_dir / 'cases.json'
+  cases_path.write_text(json.dumps(specs))
+  runner = pathlib.Path(__file__).with_name('cli_case_runner.py')
+  done = subprocess.run([sys.executable, str(runner), module, str(cases_path)],
+                        env=specs[0]['env'], capture_output=True, text=True,
+                        timeout=timeout, check=False)
+  results = []
+  for spec in specs:
+    code_path = pathlib.Path(spec['returncode'])
+    if not code_path.exists():
+      raise RuntimeError('cli_case_runner stopped before case '
+                         f"{spec['args']}: {done.stderr[-3000:]}")
+    results.append(subprocess.CompletedProcess(
+        [module, *spec['args']], int(code_path.read_text()),
+        pathlib.Path(spec['stdout']).read_text(),
+        pathlib.Path(spec['stderr']).read_text()))
+  return results

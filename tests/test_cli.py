@@ -19,8 +19,7 @@ _write_file = cli_helpers.write_d4rl_file
 _error_line = cli_helpers.error_line
 
 
-@pytest.fixture
-def files(tmp_path):
+def _make_files(tmp_path):
   _write_file(tmp_path / 'hopper-small.hdf5', n=300)
   _write_file(tmp_path / 'hopper-wrongobs.hdf5', n=3000, obs_dim=5)
   (tmp_path / 'corrupt.hdf5').write_bytes(b'\x89HDF\r\n\x1a\n' + b'\0' * 50)
@@ -39,6 +38,11 @@ def files(tmp_path):
     with h5py.File(path, 'r+') as f:
       change(f)
   return tmp_path
+
+
+@pytest.fixture
+def files(tmp_path):
+  return _make_files(tmp_path)
 
 
 def _nan_reward(f):
@@ -100,18 +104,32 @@ BAD_INPUTS = [
 ]
 
 
-@pytest.mark.parametrize('args,message', BAD_INPUTS)
-def test_bad_input_gives_one_line_and_no_output(files, args, message):
-  args = [a.format(tmp=files) for a in args]
-  workdir = files / 'out'
+@pytest.fixture(scope='module')
+def bad_input_runs(tmp_path_factory):
+  """Every BAD_INPUTS case run once, each in a fresh forked child of one
+  interpreter: (workdir, result) per case, in order."""
+  files = _make_files(tmp_path_factory.mktemp('bad_inputs'))
   # An empty policies folder: the package ships every task's medium policy.
   (files / 'no_policies').mkdir()
-  result = _run([*args, f'--workdir={workdir}', '--steps=1000'
-                 if not any(a.startswith('--steps') for a in args) else
-                 '--seeds=1'], files,
-                {'IMEXBC_POLICIES': str(files / 'no_policies')})
+  env = {'IMEXBC_POLICIES': str(files / 'no_policies')}
+  cases, workdirs = [], []
+  for i, (args, _) in enumerate(BAD_INPUTS):
+    args = [a.format(tmp=files) for a in args]
+    workdirs.append(files / f'out{i}')
+    cases.append(([*args, f'--workdir={workdirs[-1]}', '--steps=1000'
+                   if not any(a.startswith('--steps') for a in args) else
+                   '--seeds=1'], files, env))
+  results = cli_helpers.run_module_cases(
+      'imexbc_jax.cli', cases, tmp_path_factory.mktemp('bad_input_logs'))
+  return list(zip(workdirs, results))
+
+
+@pytest.mark.parametrize('case', range(len(BAD_INPUTS)),
+                         ids=[m for _, m in BAD_INPUTS])
+def test_bad_input_gives_one_line_and_no_output(bad_input_runs, case):
+  workdir, result = bad_input_runs[case]
   assert result.returncode == 2, result.stderr[-2000:]
-  assert message in _error_line(result)
+  assert BAD_INPUTS[case][1] in _error_line(result)
   assert not workdir.exists()
 
 

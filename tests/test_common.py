@@ -103,7 +103,7 @@ def _random_dataset(seed, n=300, obs=4, act=2):
 
 
 @pytest.mark.parametrize('name', ['imbc', 'exbc'])
-def test_lambda_zero_holds_alpha_through_training(name):
+def test_lambda_zero_holds_alpha_through_training(name, fast_compile):
   """At lambda = 0 the actor loss has no alpha log pi term; eq. 7 alone would
   raise log alpha by its learning rate every step (BUILD_NOTES)."""
   module = algos.get(name)
@@ -113,14 +113,18 @@ def test_lambda_zero_holds_alpha_through_training(name):
         module.default_config(), hidden_dims=(16,), batch_size=16,
         ensemble_size=2, topk=1, lambda_=lambda_, init_alpha=0.3).validate()
     algorithm = module.make(config, obs, act)
-    states = jax.vmap(algorithm.init)(train.seed_keys(0, 1))
-    states, _ = train.make_train_chunk(algorithm.update, 20)(states, data)
+    keys = train.seed_keys(0, 1)
+    states = fast_compile(jax.jit(jax.vmap(algorithm.init)), keys)(keys)
+    chunk = fast_compile(train.make_train_chunk(algorithm.update, 20),
+                         states, data)
+    states, _ = chunk(states, data)
     held = np.all(np.asarray(states.log_alpha) == np.float32(np.log(0.3)))
     assert held == (lambda_ == 0.0), lambda_
 
 
 @pytest.mark.parametrize('name', ['imbc', 'exbc'])
-def test_lambda_zero_skips_the_critics_and_leaves_the_actor_as_it_was(name):
+def test_lambda_zero_skips_the_critics_and_leaves_the_actor_as_it_was(
+    name, fast_compile):
   """At lambda = 0 eq. 6 / eq. 17 read no Q, so the critics are not trained.
   The actor must still follow the same path as with the critics trained:
   lambda = 1e-30 trains them (and alpha) but weights them out of the actor's
@@ -135,8 +139,9 @@ def test_lambda_zero_skips_the_critics_and_leaves_the_actor_as_it_was(name):
     algorithm = module.make(config, obs, act)
     states = jax.vmap(algorithm.init)(train.seed_keys(0, 1))
     init = jax.tree_util.tree_map(np.array, states)  # the chunk donates states
-    states, metrics = train.make_train_chunk(algorithm.update, 20)(states,
-                                                                   data)
+    chunk = fast_compile(train.make_train_chunk(algorithm.update, 20),
+                         states, data)
+    states, metrics = chunk(states, data)
     out[lambda_] = (init, states, metrics)
   init, skipped, metrics = out[0.0]
   _, trained, trained_metrics = out[1e-30]

@@ -12,6 +12,7 @@ import subprocess
 import sys
 
 import jax
+import flax.struct
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -121,17 +122,40 @@ def test_rejects_mismatched_seed_axes(evaluate, params):
     evaluate(bad, KEY)
 
 
+@flax.struct.dataclass
+class _PointState:
+  obs: jax.Array
+  reward: jax.Array
+  done: jax.Array
+
+
+class _PointEnv:
+  """A point pushed by its actions in the plane, paid -|x|^2 each step and
+  ended once it leaves the unit square: the evaluator's loop with a program
+  that compiles in a second (MJX's take ~40 s here)."""
+  observation_size = action_size = 2
+
+  def reset(self, key):
+    return _PointState(obs=jax.random.uniform(key, (2,), minval=-0.5,
+                                              maxval=0.5),
+                       reward=jnp.float32(0), done=jnp.float32(0))
+
+  def step(self, state, action):
+    obs = state.obs + 0.1 * action
+    return _PointState(obs=obs, reward=-jnp.sum(obs ** 2),
+                       done=(jnp.abs(obs).max() > 1).astype(jnp.float32))
+
+
 def test_sampling_evaluator_shares_states_and_draws_per_seed():
-  # Maze2D: its evaluator compiles far faster than hopper's.
-  maze = envs.tasks.make_env('maze2d-umaze-dense')  # every step pays
-  shape = (maze.observation_size, maze.action_size)
+  point = _PointEnv()
+  shape = (point.observation_size, point.action_size)
   w = 0.5 * jax.random.normal(jax.random.PRNGKey(3), shape)
-  same = {'w': jnp.stack([w, w]), 'b': jnp.zeros((2, maze.action_size))}
+  same = {'w': jnp.stack([w, w]), 'b': jnp.zeros((2, point.action_size))}
   mode = jax.device_get(
-      envs.make_evaluator(maze, linear_policy, EPISODES, 30)(same, KEY))
+      envs.make_evaluator(point, linear_policy, EPISODES, 30)(same, KEY))
   # A sampler that ignores its key is the deterministic evaluator.
   keyless = envs.make_sampling_evaluator(
-      maze, lambda p, obs, _: linear_policy(p, obs), EPISODES, 30)
+      point, lambda p, obs, _: linear_policy(p, obs), EPISODES, 30)
   np.testing.assert_array_equal(
       jax.device_get(keyless(same, KEY)).returns, mode.returns)
 
@@ -139,7 +163,7 @@ def test_sampling_evaluator_shares_states_and_draws_per_seed():
     return jnp.tanh(obs @ p['w'] + p['b']
                     + jax.random.normal(key, (obs.shape[0], shape[1])))
 
-  sampled = envs.make_sampling_evaluator(maze, noisy, EPISODES, 30)
+  sampled = envs.make_sampling_evaluator(point, noisy, EPISODES, 30)
   first = jax.device_get(sampled(same, KEY))
   # Equal params, but each seed draws its own actions.
   assert not np.array_equal(first.returns[0], first.returns[1])
