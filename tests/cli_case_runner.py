@@ -1,13 +1,14 @@
-"""Runs many invocations of one CLI module in one interpreter.
+"""Serves invocations of one CLI module from one interpreter.
 
-Python and JAX start-up take ~3 s of each error-case subprocess on the 2-core
-CPU, more than the case itself. This script imports the module once, then
-forks a child per case: each child sets its own environment, cwd and argv and
-calls ``module.main()`` before any JAX backend exists, so it meets the CLI as a
-fresh process would. Usage (see cli_helpers.run_module_cases):
-  python cli_case_runner.py MODULE CASES.json
-CASES.json: a list of {args, env, cwd, stdout, stderr, returncode} where the
-last three are paths; the child's output and exit status are written there.
+Python and JAX start-up take ~3 s of each CLI subprocess on the 2-core CPU,
+more than an error case itself. This script imports the module once, then for
+each case read from stdin forks a child: the child sets its own environment,
+cwd and argv and calls ``module.main()`` before any JAX backend exists, so it
+meets the CLI as a fresh process would. Usage (see cli_helpers.ForkedCli):
+  python cli_case_runner.py MODULE
+Each stdin line is a JSON case {args, env, cwd, stdout, stderr} (the last two
+are paths for the child's output); the exit status (negative for a signal) is
+written back as one line on stdout once the child has ended.
 """
 
 import importlib
@@ -36,9 +37,7 @@ def _run_case(module, case) -> int:
 
 
 def main():
-  module_name, cases_path = sys.argv[1:3]
-  with open(cases_path) as f:
-    cases = json.load(f)
+  module_name = sys.argv[1]
   module = importlib.import_module(module_name)
   # A backend made before fork() would be shared by every child, threads and
   # all; the CLI modules make none at import, and this keeps it so.
@@ -46,8 +45,10 @@ def main():
   if xla_bridge._backends:  # pylint: disable=protected-access
     sys.exit(f'{module_name} made a JAX backend at import; run its cases '
              'one subprocess each')
-  for case in cases:
-    sys.stdout.flush()
+  protocol = sys.stdout
+  for line in sys.stdin:
+    case = json.loads(line)
+    protocol.flush()
     sys.stderr.flush()
     pid = os.fork()
     if pid == 0:
@@ -62,8 +63,8 @@ def main():
       finally:
         os._exit(code)  # pylint: disable=protected-access
     _, status = os.waitpid(pid, 0)
-    with open(case['returncode'], 'w') as f:
-      f.write(str(os.waitstatus_to_exitcode(status)))
+    protocol.write(f'{os.waitstatus_to_exitcode(status)}\n')
+    protocol.flush()
 
 
 if __name__ == '__main__':

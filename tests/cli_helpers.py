@@ -3,6 +3,8 @@
 import json
 import os
 import pathlib
+import select
+import signal
 import subprocess
 import sys
 
@@ -57,40 +59,66 @@ def error_line(result, prog='imexbc-train'):
   return lines[0]
 
 
-# Environment read when JAX is imported, so the one interpreter that runs every
-# case of run_module_cases must already have it.
+# Environment read when JAX is imported, so the one interpreter that serves
+# every case of a ForkedCli must already have it.
 _IMPORT_TIME_ENV = ('JAX_', 'XLA_FLAGS')
 
 
-def run_module_cases(module, cases, tmp_dir, timeout=600):
-  """Like run_module for each (args, cwd, env_extra) of ``cases``, as one
-  interpreter that forks a fresh child per case (tests/cli_case_runner.py);
-  returns one CompletedProcess per case, in order."""
-  tmp_dir = pathlib.Path(tmp_dir)
-  specs, envs = [], []
-  for i, (args, cwd, env_extra) in enumerate(cases):
+def _import_time_env(env):
+  return {k: v for k, v in env.items() if k.startswith(_IMPORT_TIME_ENV)}
+
+
+class ForkedCli:
+  """``run_module`` for one CLI module without a new interpreter per run.
+
+  One server process (tests/cli_case_runner.py) imports the module; each
+  ``run`` forks a fresh child of it, so runs see their own flags, environment,
+  cwd and JAX backend as separate processes would, but skip Python and JAX
+  start-up. Runs happen one at a time, in call order.
+  """
+
+  def __init__(self, module, log_dir):
+    self._module = module
+    self._log_dir = pathlib.Path(log_dir)
+    self._count = 0
+    self._env = subprocess_env()
+    runner = pathlib.Path(__file__).with_name('cli_case_runner.py')
+    self._server_log = self._log_dir / 'server.stderr'
+    with open(self._server_log, 'w') as log:
+      # Its own session, so that close() can end a child that hangs too.
+      self._server = subprocess.Popen(
+          [sys.executable, str(runner), module], env=self._env,
+          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log,
+          text=True, start_new_session=True)
+
+  def run(self, args, cwd, env_extra=None, timeout=600):
     env = subprocess_env(cwd, env_extra)
-    envs.append({k: v for k, v in env.items()
-                 if k.startswith(_IMPORT_TIME_ENV)})
-    specs.append({'args': list(args), 'env': env, 'cwd': str(cwd),
-                  **{name: str(tmp_dir / f'case{i}.{name}')
-                     for name in ('stdout', 'stderr', 'returncode')}})
-  if any(e != envs[0] for e in envs):
-    raise ValueError('cases differ in JAX_*/XLA_FLAGS; run them apart')
-  cases_path = tmp_dir / 'cases.json'
-  cases_path.write_text(json.dumps(specs))
-  runner = pathlib.Path(__file__).with_name('cli_case_runner.py')
-  done = subprocess.run([sys.executable, str(runner), module, str(cases_path)],
-                        env=specs[0]['env'], capture_output=True, text=True,
-                        timeout=timeout, check=False)
-  results = []
-  for spec in specs:
-    code_path = pathlib.Path(spec['returncode'])
-    if not code_path.exists():
-      raise RuntimeError('cli_case_runner stopped before case '
-                         f"{spec['args']}: {done.stderr[-3000:]}")
-    results.append(subprocess.CompletedProcess(
-        [module, *spec['args']], int(code_path.read_text()),
-        pathlib.Path(spec['stdout']).read_text(),
-        pathlib.Path(spec['stderr']).read_text()))
-  return results
+    if _import_time_env(env) != _import_time_env(self._env):
+      raise ValueError('a ForkedCli run cannot change JAX_*/XLA_FLAGS; use '
+                       'run_module')
+    self._count += 1
+    out, err = (self._log_dir / f'run{self._count}.{name}'
+                for name in ('stdout', 'stderr'))
+    case = {'args': [str(a) for a in args], 'env': env, 'cwd': str(cwd),
+            'stdout': str(out), 'stderr': str(err)}
+    self._server.stdin.write(json.dumps(case) + '\n')
+    self._server.stdin.flush()
+    ready, _, _ = select.select([self._server.stdout], [], [], timeout)
+    line = self._server.stdout.readline() if ready else ''
+    if not line:
+      self.close()
+      raise RuntimeError(f'{self._module} run {args} gave no exit status '
+                         f'within {timeout} s; server stderr: '
+                         f'{self._server_log.read_text()[-3000:]}')
+    return subprocess.CompletedProcess([self._module, *case['args']],
+                                       int(line), out.read_text(),
+                                       err.read_text())
+
+  def close(self):
+    if self._server.poll() is None:
+      self._server.stdin.close()
+      try:
+        self._server.wait(timeout=5)
+      except subprocess.TimeoutExpired:
+        os.killpg(self._server.pid, signal.SIGKILL)
+        self._server.wait()

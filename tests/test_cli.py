@@ -105,23 +105,30 @@ BAD_INPUTS = [
 
 
 @pytest.fixture(scope='module')
-def bad_input_runs(tmp_path_factory):
-  """Every BAD_INPUTS case run once, each in a fresh forked child of one
-  interpreter: (workdir, result) per case, in order."""
+def cli(tmp_path_factory):
+  """imexbc-train runs as forked children of one interpreter."""
+  forked = cli_helpers.ForkedCli('imexbc_jax.cli',
+                                 tmp_path_factory.mktemp('cli_logs'))
+  yield forked
+  forked.close()
+
+
+@pytest.fixture(scope='module')
+def bad_input_runs(tmp_path_factory, cli):
+  """Every BAD_INPUTS case run once: (workdir, result) per case, in order."""
   files = _make_files(tmp_path_factory.mktemp('bad_inputs'))
   # An empty policies folder: the package ships every task's medium policy.
   (files / 'no_policies').mkdir()
   env = {'IMEXBC_POLICIES': str(files / 'no_policies')}
-  cases, workdirs = [], []
+  runs = []
   for i, (args, _) in enumerate(BAD_INPUTS):
     args = [a.format(tmp=files) for a in args]
-    workdirs.append(files / f'out{i}')
-    cases.append(([*args, f'--workdir={workdirs[-1]}', '--steps=1000'
-                   if not any(a.startswith('--steps') for a in args) else
-                   '--seeds=1'], files, env))
-  results = cli_helpers.run_module_cases(
-      'imexbc_jax.cli', cases, tmp_path_factory.mktemp('bad_input_logs'))
-  return list(zip(workdirs, results))
+    workdir = files / f'out{i}'
+    runs.append((workdir, cli.run(
+        [*args, f'--workdir={workdir}', '--steps=1000'
+         if not any(a.startswith('--steps') for a in args) else '--seeds=1'],
+        files, env)))
+  return runs
 
 
 @pytest.mark.parametrize('case', range(len(BAD_INPUTS)),
@@ -133,27 +140,28 @@ def test_bad_input_gives_one_line_and_no_output(bad_input_runs, case):
   assert not workdir.exists()
 
 
-def test_missing_workdir_and_other_runs_workdir(files):
-  result = _run(['--steps=1000'], files)
+def test_missing_workdir_and_other_runs_workdir(files, cli):
+  result = cli.run(['--steps=1000'], files)
   assert result.returncode == 2
   assert '--workdir is required' in _error_line(result)
-  result = _run(['--steps=1000', f'--workdir={files / "used"}'], files)
+  result = cli.run(['--steps=1000', f'--workdir={files / "used"}'], files)
   assert result.returncode == 2
   assert 'holds another run' in _error_line(result)
   assert (files / 'used' / 'config.json').read_text() == '{}'
 
 
-def test_unknown_flag_and_stray_argument_are_rejected(files):
-  result = _run(['--no_such_flag=1', f'--workdir={files / "x"}'], files)
+def test_unknown_flag_and_stray_argument_are_rejected(files, cli):
+  result = cli.run(['--no_such_flag=1', f'--workdir={files / "x"}'], files)
   assert result.returncode != 0
   assert 'no_such_flag' in result.stderr
-  result = _run(['stray', f'--workdir={files / "x"}'], files)
+  result = cli.run(['stray', f'--workdir={files / "x"}'], files)
   assert result.returncode != 0
   assert 'unexpected arguments: stray' in result.stderr
   assert not (files / 'x').exists()
 
 
 def test_tiny_run_end_to_end(tmp_path):
+  # A real `python -m imexbc_jax.cli` process, as a user starts it.
   # Maze2D sizes: its evaluation compiles in a third of hopper's time.
   data = tmp_path / 'maze2d-umaze-tiny.hdf5'
   _write_file(data, n=2000, obs_dim=4, act_dim=2)
@@ -192,14 +200,14 @@ def test_tiny_run_end_to_end(tmp_path):
   assert 'updates/s per seed' in result.stderr
 
 
-def test_cpu_evaluation_batch_that_would_deadlock_is_refused(files):
+def test_cpu_evaluation_batch_that_would_deadlock_is_refused(files, cli):
   import jaxlib  # pylint: disable=g-import-not-at-top
   if tuple(int(p) for p in jaxlib.__version__.split('.')[:2]) >= (0, 11):
     pytest.skip('the deadlock is specific to jaxlib < 0.11 on the CPU')
   workdir = files / 'out'
-  result = _run([f'--dataset={files}/hopper-small.hdf5', '--env=hopper',
-                 '--batch_size=64', '--seeds=3', '--eval_episodes=1000',
-                 '--steps=1000', f'--workdir={workdir}'], files)
+  result = cli.run([f'--dataset={files}/hopper-small.hdf5', '--env=hopper',
+                    '--batch_size=64', '--seeds=3', '--eval_episodes=1000',
+                    '--steps=1000', f'--workdir={workdir}'], files)
   assert result.returncode == 2
   assert 'would hang' in _error_line(result)
   assert not workdir.exists()
