@@ -89,3 +89,15 @@ def single_update():
                          init(train.seed_keys(0, 2)), data)
     return SingleUpdate(algo, step, data, init)
   return build
+
+
+@pytest.fixture(scope='module')
+def forked_cli(tmp_path_factory):
+  """imexbc-train runs as forked children of one interpreter, which skips
+  Python and JAX start-up per run (cli_helpers.ForkedCli); a SIGKILL ends
+  the child alone, as it would end a separate process."""
+  import cli_helpers  # pylint: disable=g-import-not-at-top
+  forked = cli_helpers.ForkedCli('imexbc_jax.cli',
+                                 tmp_path_factory.mktemp('cli_logs'))
+  yield forked
+  forked.close()

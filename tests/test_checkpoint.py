@@ -20,19 +20,13 @@ TINY = ['--seeds=2', '--steps=40', '--chunk_steps=10', '--eval_every=40',
         '--hidden_dims=16,16', '--batch_size=32', '--checkpoint_every=20']
 
 
-_CLI = None  # the module's ForkedCli, made by _forked_cli
+_CLI = None  # conftest's forked_cli, for the helpers below
 
 
 @pytest.fixture(scope='module', autouse=True)
-def _forked_cli(tmp_path_factory):
-  """imexbc-train runs as forked children of one interpreter, which skips
-  Python and JAX start-up per run (cli_helpers.ForkedCli); a SIGKILL ends
-  the child alone, as it would end a separate process."""
+def _cli(forked_cli):
   global _CLI  # pylint: disable=global-statement
-  _CLI = cli_helpers.ForkedCli('imexbc_jax.cli',
-                               tmp_path_factory.mktemp('cli_logs'))
-  yield
-  _CLI.close()
+  _CLI = forked_cli
 
 
 def _run(args, cwd, env_extra=None):

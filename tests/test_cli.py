@@ -105,16 +105,7 @@ BAD_INPUTS = [
 
 
 @pytest.fixture(scope='module')
-def cli(tmp_path_factory):
-  """imexbc-train runs as forked children of one interpreter."""
-  forked = cli_helpers.ForkedCli('imexbc_jax.cli',
-                                 tmp_path_factory.mktemp('cli_logs'))
-  yield forked
-  forked.close()
-
-
-@pytest.fixture(scope='module')
-def bad_input_runs(tmp_path_factory, cli):
+def bad_input_runs(tmp_path_factory, forked_cli):
   """Every BAD_INPUTS case run once: (workdir, result) per case, in order."""
   files = _make_files(tmp_path_factory.mktemp('bad_inputs'))
   # An empty policies folder: the package ships every task's medium policy.
@@ -124,7 +115,7 @@ def bad_input_runs(tmp_path_factory, cli):
   for i, (args, _) in enumerate(BAD_INPUTS):
     args = [a.format(tmp=files) for a in args]
     workdir = files / f'out{i}'
-    runs.append((workdir, cli.run(
+    runs.append((workdir, forked_cli.run(
         [*args, f'--workdir={workdir}', '--steps=1000'
          if not any(a.startswith('--steps') for a in args) else '--seeds=1'],
         files, env)))
@@ -140,21 +131,23 @@ def test_bad_input_gives_one_line_and_no_output(bad_input_runs, case):
   assert not workdir.exists()
 
 
-def test_missing_workdir_and_other_runs_workdir(files, cli):
-  result = cli.run(['--steps=1000'], files)
+def test_missing_workdir_and_other_runs_workdir(files, forked_cli):
+  result = forked_cli.run(['--steps=1000'], files)
   assert result.returncode == 2
   assert '--workdir is required' in _error_line(result)
-  result = cli.run(['--steps=1000', f'--workdir={files / "used"}'], files)
+  result = forked_cli.run(['--steps=1000', f'--workdir={files / "used"}'],
+                          files)
   assert result.returncode == 2
   assert 'holds another run' in _error_line(result)
   assert (files / 'used' / 'config.json').read_text() == '{}'
 
 
-def test_unknown_flag_and_stray_argument_are_rejected(files, cli):
-  result = cli.run(['--no_such_flag=1', f'--workdir={files / "x"}'], files)
+def test_unknown_flag_and_stray_argument_are_rejected(files, forked_cli):
+  result = forked_cli.run(['--no_such_flag=1', f'--workdir={files / "x"}'],
+                          files)
   assert result.returncode != 0
   assert 'no_such_flag' in result.stderr
-  result = cli.run(['stray', f'--workdir={files / "x"}'], files)
+  result = forked_cli.run(['stray', f'--workdir={files / "x"}'], files)
   assert result.returncode != 0
   assert 'unexpected arguments: stray' in result.stderr
   assert not (files / 'x').exists()
@@ -200,14 +193,15 @@ def test_tiny_run_end_to_end(tmp_path):
   assert 'updates/s per seed' in result.stderr
 
 
-def test_cpu_evaluation_batch_that_would_deadlock_is_refused(files, cli):
+def test_cpu_evaluation_batch_that_would_deadlock_is_refused(files, forked_cli):
   import jaxlib  # pylint: disable=g-import-not-at-top
   if tuple(int(p) for p in jaxlib.__version__.split('.')[:2]) >= (0, 11):
     pytest.skip('the deadlock is specific to jaxlib < 0.11 on the CPU')
   workdir = files / 'out'
-  result = cli.run([f'--dataset={files}/hopper-small.hdf5', '--env=hopper',
-                    '--batch_size=64', '--seeds=3', '--eval_episodes=1000',
-                    '--steps=1000', f'--workdir={workdir}'], files)
+  result = forked_cli.run(
+      [f'--dataset={files}/hopper-small.hdf5', '--env=hopper',
+       '--batch_size=64', '--seeds=3', '--eval_episodes=1000', '--steps=1000',
+       f'--workdir={workdir}'], files)
   assert result.returncode == 2
   assert 'would hang' in _error_line(result)
   assert not workdir.exists()

@@ -113,8 +113,7 @@ def test_lambda_zero_holds_alpha_through_training(name, fast_compile):
         module.default_config(), hidden_dims=(16,), batch_size=16,
         ensemble_size=2, topk=1, lambda_=lambda_, init_alpha=0.3).validate()
     algorithm = module.make(config, obs, act)
-    keys = train.seed_keys(0, 1)
-    states = fast_compile(jax.jit(jax.vmap(algorithm.init)), keys)(keys)
+    states = jax.vmap(algorithm.init)(train.seed_keys(0, 1))
     chunk = fast_compile(train.make_train_chunk(algorithm.update, 20),
                          states, data)
     states, _ = chunk(states, data)

@@ -1,7 +1,8 @@
 """Tests of the batched evaluator and the normalized scores (hopper, MJX).
 
 One evaluator program (S=2, E=4) and one jitted reset/step pair for the
-reference loop are compiled for the whole module; everything else reuses them.
+reference loop are compiled for the whole module; everything else reuses them,
+except the sampling test, which runs on a point env that compiles in seconds.
 """
 
 import importlib.resources
@@ -11,8 +12,8 @@ import pathlib
 import subprocess
 import sys
 
-import jax
 import flax.struct
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
