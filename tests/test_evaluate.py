@@ -1,8 +1,8 @@
 """Tests of the batched evaluator and the normalized scores (hopper, MJX).
 
-One evaluator program (S=2, E=4) and one jitted reset/step pair for the
-reference loop are compiled for the whole module; everything else reuses them,
-except the sampling test, which runs on a point env that compiles in seconds.
+One evaluator program (S=2, E=4) is compiled for the whole module and checked
+against a C MuJoCo loop; everything else reuses it, except the sampling test,
+which runs on a point env that compiles in seconds.
 """
 
 import importlib.resources
@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from imexbc_jax import envs
+from imexbc_jax.data import generate
 from imexbc_jax.envs import scores
 
 EPISODES = 4
@@ -47,7 +48,10 @@ def evaluate(env):
 @pytest.fixture(scope='module')
 def params(env):
   """Two seeds: full push (falls in ~24 steps) and a random linear policy."""
-  shape = (env.observation_size, env.action_size)
+  # brax's observation_size runs an eager reset (47 s of op-by-op compiles
+  # on the CPU); the abstract trace gives the size for free.
+  obs_size = jax.eval_shape(env.reset, KEY).obs.shape[-1]
+  shape = (obs_size, env.action_size)
   w = 0.5 * jax.random.normal(jax.random.PRNGKey(1), shape)
   return {'w': jnp.stack([jnp.zeros(shape), w]),
           'b': jnp.stack([jnp.ones(env.action_size),
@@ -61,26 +65,38 @@ def result(evaluate, params):
 
 @pytest.fixture(scope='module')
 def reference(env):
-  """Plain Python loop over a jitted step: one seed, E episodes."""
-  reset = jax.jit(jax.vmap(env.reset))
-  step = jax.jit(jax.vmap(env.step))
+  """Python loop in C MuJoCo (float64, NumPy policy): one seed, E episodes.
 
-  def rollout(params_one_seed, key):
-    reset_key, _ = jax.random.split(key)  # as make_evaluator splits it
-    state = reset(jax.random.split(reset_key, EPISODES))
+  Independent of MJX and of the evaluator's loop, and it compiles nothing (a
+  jitted MJX reset/step pair cost 30 s of compile here). The initial states
+  are brax hopper's reset draws, written out from the same keys.
+  """
+  reset_key, _ = jax.random.split(KEY)  # as make_evaluator splits it
+  noise = env._reset_noise_scale  # pylint: disable=protected-access
+  qpos, qvel = [], []
+  for key in jax.random.split(reset_key, EPISODES):
+    _, key_q, key_v = jax.random.split(key, 3)
+    qpos.append(env.sys.init_q + jax.random.uniform(
+        key_q, (env.sys.q_size(),), minval=-noise, maxval=noise))
+    qvel.append(jax.random.uniform(
+        key_v, (env.sys.qd_size(),), minval=-noise, maxval=noise))
+  qpos, qvel = np.asarray(qpos, np.float64), np.asarray(qvel, np.float64)
+
+  def rollout(params_one_seed):
+    w, b = (np.asarray(params_one_seed[k], np.float64) for k in ('w', 'b'))
+    sims = generate._MujocoEnvs('hopper', EPISODES)  # pylint: disable=protected-access
+    sims.reset(np.arange(EPISODES), qpos, qvel)
     returns = np.zeros(EPISODES)
     lengths = np.zeros(EPISODES, np.int32)
     alive = np.ones(EPISODES, bool)
     for _ in range(MAX_STEPS):
       if not alive.any():
         break
-      # Ended episodes keep stepping here; only the bookkeeping masks them.
-      state = step(state, linear_policy(params_one_seed, state.obs))
-      reward, done = np.asarray(state.reward), np.asarray(state.done)
-      for i in np.flatnonzero(alive):
-        returns[i] += reward[i]
-        lengths[i] += 1
-        alive[i] = done[i] == 0
+      ids = np.flatnonzero(alive)  # Ended episodes stop stepping here.
+      out = sims.step(ids, np.tanh(sims.obs[ids] @ w + b))
+      returns[ids] += out['rewards']
+      lengths[ids] += 1
+      alive[ids] = ~out['dones']
     return returns, lengths
 
   return rollout
@@ -93,8 +109,9 @@ def test_matches_python_loop_per_seed(result, params, reference):
   # Episodes end at different times, so the masking after termination counts.
   assert len(np.unique(result.lengths)) > 1
   for s in range(2):
-    returns, lengths = reference(seed_params(params, s), KEY)
+    returns, lengths = reference(seed_params(params, s))
     np.testing.assert_array_equal(result.lengths[s], lengths)
+    # float32 MJX against float64 MuJoCo: 6e-6 apart when measured.
     np.testing.assert_allclose(result.returns[s], returns, rtol=1e-4,
                                atol=1e-3)
 
