@@ -48,10 +48,9 @@ def evaluate(env):
 @pytest.fixture(scope='module')
 def params(env):
   """Two seeds: full push (falls in ~24 steps) and a random linear policy."""
-  # brax's observation_size runs an eager reset (47 s of op-by-op compiles
-  # on the CPU); the abstract trace gives the size for free.
-  obs_size = jax.eval_shape(env.reset, KEY).obs.shape[-1]
-  shape = (obs_size, env.action_size)
+  # Not env.observation_size: brax runs an eager reset for it (47 s of
+  # op-by-op compiles on the CPU).
+  shape = (generate.task_spec('hopper').obs_size, env.action_size)
   w = 0.5 * jax.random.normal(jax.random.PRNGKey(1), shape)
   return {'w': jnp.stack([jnp.zeros(shape), w]),
           'b': jnp.stack([jnp.ones(env.action_size),
@@ -64,22 +63,23 @@ def result(evaluate, params):
 
 
 @pytest.fixture(scope='module')
-def reference(env):
+def reference():
   """Python loop in C MuJoCo (float64, NumPy policy): one seed, E episodes.
 
   Independent of MJX and of the evaluator's loop, and it compiles nothing (a
   jitted MJX reset/step pair cost 30 s of compile here). The initial states
   are brax hopper's reset draws, written out from the same keys.
   """
+  spec = generate.task_spec('hopper')
+  noise = spec.reset_noise_scale
   reset_key, _ = jax.random.split(KEY)  # as make_evaluator splits it
-  noise = env._reset_noise_scale  # pylint: disable=protected-access
   qpos, qvel = [], []
   for key in jax.random.split(reset_key, EPISODES):
-    _, key_q, key_v = jax.random.split(key, 3)
-    qpos.append(env.sys.init_q + jax.random.uniform(
-        key_q, (env.sys.q_size(),), minval=-noise, maxval=noise))
+    _, key_q, key_v = jax.random.split(key, 3)  # as brax hopper's reset
+    qpos.append(spec.init_qpos + np.asarray(jax.random.uniform(
+        key_q, (spec.nq,), minval=-noise, maxval=noise)))
     qvel.append(jax.random.uniform(
-        key_v, (env.sys.qd_size(),), minval=-noise, maxval=noise))
+        key_v, (spec.nv,), minval=-noise, maxval=noise))
   qpos, qvel = np.asarray(qpos, np.float64), np.asarray(qvel, np.float64)
 
   def rollout(params_one_seed):
