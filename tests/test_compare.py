@@ -217,9 +217,9 @@ def test_sweep_runs_a_baseline_on_two_devices(tmp_path):
 
 @pytest.mark.parametrize('name', sorted(
     os.path.splitext(f)[0] for f in os.listdir(ABLATIONS)))
-def test_ablation_flagfiles_build_their_imbc_config(name):
+def test_ablation_flagfiles_build_their_config(name):
   """Each ablation is a method name for compare.py and parses, through the
-  CLI's own flag handling, into the ImBC setting its name promises."""
+  CLI's own flag handling, into the algorithm and setting its name promises."""
   # compare.py's flags share names with the CLI's, so it is not imported
   # here: it passes a method NAME as --flagfile=experiments/ablations/NAME.flags.
   from imexbc_jax import cli  # pylint: disable=g-import-not-at-top
@@ -232,7 +232,8 @@ def test_ablation_flagfiles_build_their_imbc_config(name):
   expected = dict(imbc_maxq_only=dict(lambda_=1.0), imbc_bc_only=dict(lambda_=0.0),
                   imbc_topk1=dict(ensemble_size=10, topk=1),
                   imbc_topk3=dict(ensemble_size=10, topk=3),
-                  imbc_topkN=dict(ensemble_size=10, topk=10))[name]
-  assert module.NAME == 'imbc'
+                  imbc_topkN=dict(ensemble_size=10, topk=10),
+                  exbc_dice_alpha10=dict(dice_alpha=10.0))[name]
+  assert module.NAME == name.split('_')[0]
   for field, value in expected.items():
     assert getattr(config, field) == value, (name, field)
