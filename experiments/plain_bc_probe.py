@@ -37,6 +37,8 @@ _LOSS = flags.DEFINE_enum('loss', 'nll', ['nll', 'mse'], 'nll: -log pi(a|s); '
                           'mse: |tanh(mean(s)) - a|^2.')
 _EPISODES = flags.DEFINE_integer('episodes', 100, 'Evaluation episodes/seed.')
 _CHUNK = 1000
+flags.register_validator('steps', lambda s: s > 0 and s % _CHUNK == 0,
+                         f'--steps must be a positive multiple of {_CHUNK}')
 
 
 def main(argv):
@@ -58,7 +60,8 @@ def main(argv):
     params = actor.init(key, obs[:1])
     return params, optimizer.init(params)
 
-  def train_chunk(params, opt_state, key):
+  # The data are arguments, not constants baked into the compiled program.
+  def train_chunk(params, opt_state, key, obs, actions):
     def step(carry, k):
       params, opt_state = carry
       idx = jax.random.randint(k, (_BATCH.value,), 0, obs.shape[0])
@@ -71,11 +74,12 @@ def main(argv):
 
   keys = jax.random.split(jax.random.PRNGKey(0), _SEEDS.value)
   params, opt_state = jax.vmap(init)(keys)
-  chunk = jax.jit(jax.vmap(train_chunk))
+  chunk = jax.jit(jax.vmap(train_chunk, in_axes=(0, 0, 0, None, None)))
   start = time.time()
   for c in range(_STEPS.value // _CHUNK):
     params, opt_state, loss = chunk(
-        params, opt_state, jax.vmap(lambda k: jax.random.fold_in(k, c))(keys))
+        params, opt_state, jax.vmap(lambda k: jax.random.fold_in(k, c))(keys),
+        obs, actions)
   train_s = time.time() - start
 
   evaluator = evaluate.make_evaluator(
