@@ -12,6 +12,7 @@ Usage:
       --dataset=hopper-medium-mjx-v0 --hidden=64,64 --steps=30000 --seeds=2
 """
 
+import sys
 import time
 
 from absl import app
@@ -22,6 +23,7 @@ import numpy as np
 import optax
 
 from imexbc_jax import networks
+from imexbc_jax.algos import common
 from imexbc_jax.data import registry
 from imexbc_jax.envs import evaluate
 from imexbc_jax.envs import locomotion
@@ -43,8 +45,16 @@ flags.register_validator('steps', lambda s: s > 0 and s % _CHUNK == 0,
 
 def main(argv):
   del argv
-  info = registry.resolve(_DATASET.value)
-  data = registry.load(info)
+  try:
+    info = registry.resolve(_DATASET.value)
+    env = locomotion.make_env(info.task)  # Locomotion only: one env's scores.
+    data = registry.load(info)
+  except (OSError, ValueError) as e:  # DatasetError included.
+    sys.exit(f'plain_bc_probe.py: error: {e}')
+  # The same guard as imexbc-train's: this many CPU episodes would hang.
+  problem = evaluate.cpu_batch_problem(env, _SEEDS.value * _EPISODES.value)
+  if problem:
+    sys.exit(f'plain_bc_probe.py: error: --seeds x --episodes = {problem}')
   obs, actions = data.observations, data.actions
   actor = networks.TanhGaussianActor(tuple(int(w) for w in _HIDDEN.value),
                                      actions.shape[1])
@@ -83,8 +93,7 @@ def main(argv):
   train_s = time.time() - start
 
   evaluator = evaluate.make_evaluator(
-      locomotion.make_env(info.task),
-      lambda p, o: jnp.tanh(actor.apply(p, o)[0]), _EPISODES.value)
+      env, common.tanh_gaussian_mode(actor), _EPISODES.value)
   result = evaluator(params, jax.random.PRNGKey(1))
   per_seed = np.asarray(result.returns).mean(axis=1)
   norm = [scores.normalized_score(r, info.task, info.score_source)
