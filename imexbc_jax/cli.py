@@ -46,7 +46,7 @@ ALGO_FLAGS = ('ensemble_size', 'topk', 'lambda_', 'gamma', 'batch_size',
               'value_lr', 'max_weight_exponent', 'value_loss_form', 'eta',
               'cql_alpha', 'cql_n_actions', 'bc_warmup_steps', 'expectile',
               'awr_temperature', 'max_adv_weight', 'bc_alpha', 'policy_noise',
-              'noise_clip', 'policy_delay')
+              'noise_clip', 'policy_delay', 'reward_scaling')
 
 _ALGO = flags.DEFINE_string('algo', 'imbc', 'Algorithm: imbc, exbc, or a '
                             'baseline: sac_n, edac, cql, iql, td3_bc.')
@@ -155,6 +155,10 @@ flags.DEFINE_float('expectile', None, 'IQL: expectile tau of the value loss.')
 flags.DEFINE_float('awr_temperature', None, 'IQL: inverse temperature beta of '
                    'the advantage weights exp(beta A).')
 flags.DEFINE_float('max_adv_weight', None, 'IQL: cap of the advantage weights.')
+flags.DEFINE_enum('reward_scaling', None, ['return_range', 'none'],
+                  'IQL: return_range (the default, the paper\'s locomotion '
+                  'recipe) trains on rewards times 1000 / (max - min episode '
+                  'return) of the dataset; none on the rewards as given.')
 flags.DEFINE_float('bc_alpha', None, 'TD3+BC: alpha of lambda = alpha / '
                    'mean|Q|.')
 flags.DEFINE_float('policy_noise', None, 'TD3+BC: std of the target policy '
@@ -489,6 +493,10 @@ def run_training() -> dict:
 
   _check_cpu_eval_batch(env, run.seeds * run.eval_episodes)
   algorithm = module.make(algo_config, obs_dim, act_dim)
+  try:
+    train_data = algorithm.prepare_dataset(dataset)
+  except ValueError as e:
+    raise UserError(f'{info.name}: {e}') from None
   _check_disk_space(run, algorithm)
   evaluate = evaluate_lib.make_evaluator(env, algorithm.policy,
                                          run.eval_episodes,
@@ -514,7 +522,7 @@ def run_training() -> dict:
                algorithm.name, info.name, dataset.size, info.task, run.seeds,
                run.steps)
   summary = train.train(
-      algorithm, dataset, run, evaluate,
+      algorithm, train_data, run, evaluate,
       score_fn=lambda r: scores.normalized_score(r, info.task,
                                                  info.score_source),
       random_return=reference.r_min, run_info=run_info, resume=resume)

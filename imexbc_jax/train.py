@@ -360,7 +360,8 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
 
   Args:
     algorithm: an ``Algorithm`` (init/update/policy) built for the dataset.
-    dataset: the device-resident dataset, shared by all seeds.
+    dataset: the device-resident dataset, shared by all seeds, as
+      ``algorithm.prepare_dataset`` returns it (the caller applies it once).
     run: run settings (validated).
     evaluate: ``evaluate(actor_params_stacked, key) -> EvalResult`` with
       ``returns`` (S, E).

@@ -79,6 +79,12 @@ def test_algorithm_fits_the_shared_loop(name):
   assert np.all(np.abs(np.asarray(actions)) <= 1.0)
   np.testing.assert_array_equal(
       np.asarray(actions), np.asarray(act(algorithm.actor_params(states), obs)))
+  # Only IQL changes the data before training (its reward scaling).
+  prepared = algorithm.prepare_dataset(data)
+  same = jax.tree_util.tree_map(
+      lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b))),
+      prepared, data)
+  assert all(jax.tree_util.tree_leaves(same)) == (name != 'iql'), same
 
 
 def test_every_algorithm_uses_per_array_adam():

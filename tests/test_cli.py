@@ -32,7 +32,8 @@ def _make_files(tmp_path):
   for name, change in (('norewards', lambda f: f.pop('rewards')),
                        ('nanreward', _nan_reward),
                        ('strings', _string_actions),
-                       ('empty', _empty)):
+                       ('empty', _empty),
+                       ('zerorewards', _zero_rewards)):
     path = tmp_path / f'hopper-{name}.hdf5'
     _write_file(path, n=300)
     with h5py.File(path, 'r+') as f:
@@ -49,6 +50,10 @@ def _nan_reward(f):
   rewards = f['rewards'][()]
   rewards[7] = np.nan
   f['rewards'][...] = rewards
+
+
+def _zero_rewards(f):
+  f['rewards'][...] = 0.0
 
 
 def _string_actions(f):
@@ -101,6 +106,9 @@ BAD_INPUTS = [
     (['--time_limit_seconds=-1'], 'time_limit'),
     (['--keep_checkpoints=0'], 'keep_checkpoints'),
     (['--unroll=0'], '--unroll must be >= 1'),
+    (['--reward_scaling=none'], '--reward_scaling does not apply'),
+    (['--algo=iql', '--dataset={tmp}/hopper-zerorewards.hdf5'],
+     'episodes of different returns'),
 ]
 
 

@@ -13,6 +13,7 @@ from imexbc_jax import networks
 from imexbc_jax import train
 from imexbc_jax.algos import common
 from imexbc_jax.algos import iql
+from imexbc_jax.types import dataset_from_numpy
 
 RNG = np.random.default_rng(5)
 OBS, ACT = 4, 2
@@ -186,7 +187,8 @@ def test_one_update_follows_the_equations_in_order(setup, fast_compile):
     (dict(gamma=1.0), 'gamma'), (dict(tau=0.0), 'tau'),
     (dict(ensemble_size=0), 'ensemble_size'), (dict(batch_size=0),
                                                'batch_size'),
-    (dict(hidden_dims=()), 'hidden_dims'), (dict(value_lr=0.0), 'value_lr')])
+    (dict(hidden_dims=()), 'hidden_dims'), (dict(value_lr=0.0), 'value_lr'),
+    (dict(reward_scaling='minmax'), 'reward_scaling')])
 def test_invalid_configs_fail_clearly(changes, match):
   with pytest.raises(ValueError, match=match):
     iql.make(dataclasses.replace(SMALL, **changes), OBS, ACT)
@@ -200,3 +202,64 @@ def test_defaults_are_the_papers():
                                                              256)
   assert c.actor_lr == c.critic_lr == c.value_lr == 3e-4
   assert c.hidden_dims == (256, 256, 256)
+  assert c.reward_scaling == 'return_range'
+
+
+def _episodes_dataset(episode_lengths, seed=0):
+  rng = np.random.default_rng(seed)
+  n = sum(episode_lengths)
+  starts = np.zeros(n, bool)
+  starts[np.cumsum([0, *episode_lengths[:-1]])] = True
+  return dataset_from_numpy(
+      rng.normal(size=(n, OBS)), rng.uniform(-1, 1, (n, ACT)),
+      rng.normal(1.0, 2.0, size=n), rng.normal(size=(n, OBS)),
+      rng.uniform(size=n) < 0.05, starts)
+
+
+def test_episode_returns_match_a_loop_over_episodes():
+  lengths = [3, 1, 7, 2, 5]
+  data = _episodes_dataset(lengths)
+  rewards = np.asarray(data.rewards, np.float64)
+  expected, row = [], 0
+  for length in lengths:
+    expected.append(rewards[row:row + length].sum())
+    row += length
+  np.testing.assert_allclose(
+      common.episode_returns(rewards, np.asarray(data.episode_starts)),
+      expected, rtol=1e-12)
+  # The first row starts an episode even where the flag says otherwise.
+  starts = np.asarray(data.episode_starts).copy()
+  starts[0] = False
+  np.testing.assert_allclose(common.episode_returns(rewards, starts),
+                             expected, rtol=1e-12)
+
+
+def test_reward_scaling_is_the_papers_return_range_recipe():
+  """IQL trains on r * 1000 / (max - min episode return); every other field
+  and the 'none' setting leave the data as loaded."""
+  lengths = [4, 9, 2, 6, 6, 1]
+  data = _episodes_dataset(lengths, seed=3)
+  rewards = np.asarray(data.rewards, np.float64)
+  bounds = np.cumsum([0, *lengths])
+  returns = [rewards[a:b].sum() for a, b in zip(bounds[:-1], bounds[1:])]
+  scale = 1000.0 / (max(returns) - min(returns))
+  prepared = iql.make(SMALL, OBS, ACT).prepare_dataset(data)
+  np.testing.assert_allclose(np.asarray(prepared.rewards), rewards * scale,
+                             rtol=1e-5)
+  scaled = common.episode_returns(np.asarray(prepared.rewards),
+                                  np.asarray(data.episode_starts))
+  np.testing.assert_allclose(scaled.max() - scaled.min(), 1000.0, rtol=1e-4)
+  for field in ('observations', 'actions', 'next_observations', 'dones',
+                'episode_starts', 'initial_observations'):
+    np.testing.assert_array_equal(np.asarray(getattr(prepared, field)),
+                                  np.asarray(getattr(data, field)))
+  unscaled = iql.make(dataclasses.replace(SMALL, reward_scaling='none'), OBS,
+                      ACT).prepare_dataset(data)
+  np.testing.assert_array_equal(np.asarray(unscaled.rewards), rewards)
+
+
+def test_reward_scaling_refuses_data_whose_returns_are_all_equal():
+  data = _episodes_dataset([5, 5, 5])
+  data = data.replace(rewards=jnp.full_like(data.rewards, 0.5))
+  with pytest.raises(ValueError, match='--reward_scaling=none'):
+    iql.make(SMALL, OBS, ACT).prepare_dataset(data)

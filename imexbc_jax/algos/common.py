@@ -10,12 +10,18 @@ import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from imexbc_jax import losses
 from imexbc_jax import networks
 from imexbc_jax.types import Dataset
 from imexbc_jax.types import Transition
+
+
+def dataset_unchanged(dataset: Dataset) -> Dataset:
+  """The ``prepare_dataset`` of methods that train on the data as loaded."""
+  return dataset
 
 
 class Algorithm(NamedTuple):
@@ -27,6 +33,47 @@ class Algorithm(NamedTuple):
   # (actor_params, observations (B, obs)) -> deterministic actions (B, act).
   policy: Callable[[Any, jax.Array], jax.Array]
   actor_params: Callable[[Any], Any]
+  # Loaded dataset -> the dataset ``update`` trains on (e.g. IQL's reward
+  # rescaling). Called once by the caller, outside jit, before training;
+  # raises ValueError (one line) for data it cannot prepare. Evaluation
+  # always scores the environment's own rewards.
+  prepare_dataset: Callable[[Dataset], Dataset] = dataset_unchanged
+
+
+def episode_returns(rewards: np.ndarray,
+                    episode_starts: np.ndarray) -> np.ndarray:
+  """Undiscounted return of each episode (or truncated piece) of a dataset,
+  episodes delimited by ``episode_starts`` (the first row always starts one)."""
+  rewards = np.asarray(rewards, np.float64)
+  starts = np.asarray(episode_starts, bool).copy()
+  if starts.size:
+    starts[0] = True
+  return np.add.reduceat(rewards, np.flatnonzero(starts)) if rewards.size \
+      else np.zeros(0)
+
+
+def scale_rewards_by_return_range(dataset: Dataset,
+                                  target_range: float = 1000.0) -> Dataset:
+  """Rewards times target_range / (max - min episode return) of the dataset.
+
+  IQL's locomotion recipe (Kostrikov et al. 2022, appendix: rewards divided
+  by the difference of the best and worst trajectories' returns; the
+  authors' code also multiplies by 1000), which puts the advantages that
+  exp(beta A) sees on the same scale for every task.
+
+  Raises:
+    ValueError: every episode has the same return (nothing to scale by).
+  """
+  returns = episode_returns(np.asarray(dataset.rewards),
+                            np.asarray(dataset.episode_starts))
+  spread = float(returns.max() - returns.min()) if returns.size else 0.0
+  if not spread > 1e-6:
+    raise ValueError(
+        f'reward scaling by the return range needs episodes of different '
+        f'returns, but all {returns.size} episode(s) of the dataset return '
+        f'{returns.max() if returns.size else 0.0:.6g}; pass '
+        f'--reward_scaling=none')
+  return dataset.replace(rewards=dataset.rewards * (target_range / spread))
 
 
 # Checks of config fields that several algorithms share: field -> (is_invalid,

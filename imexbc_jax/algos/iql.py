@@ -20,8 +20,11 @@ Deviations from the paper:
   state-independent log-std.
 - Constant actor learning rate: the paper decays it by a cosine schedule over
   the run, whose length an ``Algorithm`` does not know.
-- Rewards are used as given: the paper rescales locomotion rewards by
-  1000 / (max return - min return) of the dataset, which ``init`` never sees.
+- ``reward_scaling='return_range'`` (the default) rescales the rewards of
+  every dataset, as the paper does for locomotion, by 1000 / (max - min
+  episode return) (``Algorithm.prepare_dataset``); the paper gives maze and
+  antmaze rewards other treatments, which are not built here. ``'none'``
+  trains on the rewards as given.
 - Three hidden layers of 256 for every network (the shared comparison
   protocol); the paper uses two.
 
@@ -47,6 +50,7 @@ from imexbc_jax.algos import common
 from imexbc_jax.types import Dataset
 
 NAME = 'iql'
+REWARD_SCALINGS = ('return_range', 'none')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,6 +73,9 @@ class IQLConfig:
   # beta of eq. 7: 0 is plain behaviour cloning, large values maxQ.
   awr_temperature: float = 3.0
   max_adv_weight: float = 100.0
+  # 'return_range': rewards times 1000 / (max - min episode return) of the
+  # dataset before training (the paper's locomotion recipe); 'none': as given.
+  reward_scaling: str = 'return_range'
 
   def validate(self) -> 'IQLConfig':
     """Raises ValueError with one line for impossible combinations."""
@@ -83,6 +90,10 @@ class IQLConfig:
     if self.max_adv_weight <= 0:
       raise ValueError(f'max_adv_weight must be > 0, got '
                        f'{self.max_adv_weight}')
+    if self.reward_scaling not in REWARD_SCALINGS:
+      raise ValueError(f'reward_scaling must be one of '
+                       f'{", ".join(REWARD_SCALINGS)}, got '
+                       f'{self.reward_scaling!r}')
     return self
 
 
@@ -236,6 +247,10 @@ def make(config: IQLConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
                    **value_metrics, **critic_metrics, **actor_metrics)
     return new_state, metrics
 
+  prepare = (common.scale_rewards_by_return_range
+             if config.reward_scaling == 'return_range'
+             else common.dataset_unchanged)
   return common.Algorithm(name=NAME, config=config, init=init, update=update,
                           policy=common.tanh_gaussian_mode(actor),
-                          actor_params=lambda s: s.actor_params)
+                          actor_params=lambda s: s.actor_params,
+                          prepare_dataset=prepare)
