@@ -45,11 +45,11 @@ def episode_returns(rewards: np.ndarray,
   """Undiscounted return of each episode (or truncated piece) of a dataset,
   episodes delimited by ``episode_starts`` (the first row always starts one)."""
   rewards = np.asarray(rewards, np.float64)
+  if not rewards.size:
+    return np.zeros(0)
   starts = np.asarray(episode_starts, bool).copy()
-  if starts.size:
-    starts[0] = True
-  return np.add.reduceat(rewards, np.flatnonzero(starts)) if rewards.size \
-      else np.zeros(0)
+  starts[0] = True
+  return np.add.reduceat(rewards, np.flatnonzero(starts))
 
 
 def scale_rewards_by_return_range(dataset: Dataset,
