@@ -23,6 +23,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import bench  # pylint: disable=g-import-not-at-top,wrong-import-position
 import jax  # pylint: disable=g-import-not-at-top,wrong-import-position
 
+from imexbc_jax import algos  # pylint: disable=g-import-not-at-top,wrong-import-position
 from imexbc_jax import train  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 _TRACE_DIR = flags.DEFINE_string('trace_dir', None, 'Write the trace here.')
@@ -36,7 +37,8 @@ def main(argv):
   for spec in flags.FLAGS.config:
     module, config = bench.parse_config(spec)
     for num_seeds in (int(s) for s in flags.FLAGS.seeds):
-      algorithm = module.make(config, obs_dim, act_dim)
+      algorithm = module.make(
+          algos.config_for_dataset(module, config, dataset), obs_dim, act_dim)
       states = jax.jit(jax.vmap(algorithm.init))(train.seed_keys(0, num_seeds))
       chunk = train.make_train_chunk(algorithm.update, steps)
       compiled = chunk.lower(states, dataset).compile()

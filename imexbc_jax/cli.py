@@ -46,7 +46,8 @@ ALGO_FLAGS = ('ensemble_size', 'topk', 'lambda_', 'gamma', 'batch_size',
               'value_lr', 'max_weight_exponent', 'value_loss_form', 'eta',
               'cql_alpha', 'cql_n_actions', 'bc_warmup_steps', 'expectile',
               'awr_temperature', 'max_adv_weight', 'bc_alpha', 'policy_noise',
-              'noise_clip', 'policy_delay', 'reward_scaling')
+              'noise_clip', 'policy_delay', 'reward_scaling',
+              'normalize_observations')
 
 _ALGO = flags.DEFINE_string('algo', 'imbc', 'Algorithm: imbc, exbc, or a '
                             'baseline: sac_n, edac, cql, iql, td3_bc.')
@@ -166,6 +167,9 @@ flags.DEFINE_float('policy_noise', None, 'TD3+BC: std of the target policy '
 flags.DEFINE_float('noise_clip', None, 'TD3+BC: clip of the smoothing noise.')
 flags.DEFINE_integer('policy_delay', None, 'TD3+BC: critic updates per actor '
                      'and target update.')
+flags.DEFINE_bool('normalize_observations', None, 'TD3+BC: standardise '
+                  'observations by the dataset\'s mean and std (the paper\'s '
+                  'default; stored in config.json).')
 
 FLAGS = flags.FLAGS
 
@@ -492,6 +496,11 @@ def run_training() -> dict:
         f'{act_dim}; pass the matching --env or another dataset')
 
   _check_cpu_eval_batch(env, run.seeds * run.eval_episodes)
+  from imexbc_jax import algos  # pylint: disable=g-import-not-at-top
+  try:
+    algo_config = algos.config_for_dataset(module, algo_config, dataset)
+  except ValueError as e:
+    raise UserError(f'{info.name}: {e}') from None
   algorithm = module.make(algo_config, obs_dim, act_dim)
   try:
     train_data = algorithm.prepare_dataset(dataset)

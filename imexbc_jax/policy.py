@@ -80,7 +80,13 @@ def load_run(workdir: str, step: Optional[int] = None) -> LoadedRun:
     module = algos.get(identity['algo'])
     algo_config = _algo_config(module, identity['algo_config'])
     obs_dim, act_dim = config['obs_dim'], config['act_dim']
-    algorithm = module.make(algo_config, obs_dim, act_dim)
+    try:
+      algorithm = module.make(algo_config, obs_dim, act_dim)
+    except ValueError as e:
+      # E.g. a TD3+BC run of a version that stored no observation statistics.
+      raise RunError(f'{workdir}: its config.json does not rebuild the '
+                     f'algorithm ({e}); evaluate it with the version that '
+                     f'trained it') from None
     seeds = identity['run']['seeds']
     like = jax.eval_shape(jax.vmap(algorithm.init),
                           train.seed_keys(identity['run']['seed'], seeds))

@@ -51,9 +51,12 @@ def test_algorithm_fits_the_shared_loop(name):
   eval_shape: each algorithm's own tests execute and check its updates)."""
   module = algos.get(name)
   assert module.NAME == name
-  algorithm = module.make(_small(module), OBS, ACT)
-  assert algorithm.name == name
   data = _dataset()
+  config = algos.config_for_dataset(module, _small(module), data)
+  # Only TD3+BC takes settings from the data (its observation statistics).
+  assert (config != _small(module)) == (name == 'td3_bc')
+  algorithm = module.make(config, OBS, ACT)
+  assert algorithm.name == name
   keys = train.seed_keys(0, SEEDS)
   # XLA's backend at -O0 compiles the same program (HLO) ~4x faster here.
   states = jax.jit(jax.vmap(algorithm.init)).lower(keys).compile(
@@ -93,7 +96,8 @@ def test_every_algorithm_uses_per_array_adam():
   from imexbc_jax.algos import common  # pylint: disable=g-import-not-at-top
   for name in NAMES:
     module = algos.get(name)
-    algorithm = module.make(_small(module), OBS, ACT)
+    algorithm = module.make(
+        algos.config_for_dataset(module, _small(module), _dataset()), OBS, ACT)
     state = jax.eval_shape(algorithm.init, jax.random.key(0))
     opt_states = [getattr(state, f) for f in state.__dataclass_fields__
                   if f.endswith('opt_state')]

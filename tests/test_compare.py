@@ -186,6 +186,25 @@ def test_sweep_runs_a_baseline_in_two_parts(tmp_path):
   with open(tmp_path / 'cmp.csv') as f:
     (row,) = list(csv.DictReader(f))
   assert (row['seeds'], row['programs']) == ('2', '2')
+  # TD3+BC's state normalisation: the statistics of the observations trained
+  # on are in config.json, and the reloaded policy applies them.
+  import jax  # pylint: disable=g-import-not-at-top
+  from imexbc_jax import networks  # pylint: disable=g-import-not-at-top
+  from imexbc_jax import policy  # pylint: disable=g-import-not-at-top
+  run_dir = str(tmp_path / 'runs' / 'td3_bc__maze-tiny__seeds1-1')
+  loaded = policy.load_run(run_dir)
+  observations = np.asarray(policy.run_dataset(loaded).observations)
+  algo_config = loaded.config['identity']['algo_config']
+  mean = observations.astype(np.float64).mean(0)
+  std = observations.astype(np.float64).std(0) + 1e-3
+  np.testing.assert_allclose(algo_config['observation_mean'], mean, rtol=1e-9)
+  np.testing.assert_allclose(algo_config['observation_std'], std, rtol=1e-9)
+  obs = observations[:6]
+  params = jax.tree_util.tree_map(lambda x: x[0], loaded.actor_params)
+  expected = np.tanh(networks.MLP((16, 16), 2).apply(
+      params, ((obs - mean) / std).astype(np.float32)))
+  np.testing.assert_allclose(policy.numpy_policy(run_dir, seed=1)(obs),
+                             expected, rtol=1e-4, atol=1e-5)
 
 
 def test_sweep_runs_a_baseline_on_two_devices(tmp_path):

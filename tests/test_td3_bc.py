@@ -1,6 +1,7 @@
 """TD3+BC (Fujimoto and Gu 2021): the actor loss, target smoothing and
-Bellman target against NumPy formulas from the paper, the delayed actor and
-target updates, and the update's finiteness and determinism over seeds."""
+Bellman target against NumPy formulas from the paper, the state
+normalisation, the delayed actor and target updates, and the update's
+finiteness and determinism over seeds."""
 
 import dataclasses
 
@@ -9,15 +10,22 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from imexbc_jax import algos
 from imexbc_jax import networks
 from imexbc_jax import train
 from imexbc_jax.algos import common
 from imexbc_jax.algos import td3_bc
+from imexbc_jax.types import dataset_from_numpy
 
 RNG = np.random.default_rng(11)
 OBS, ACT = 4, 2
+# Observation statistics far from (0, 1), so that a missed or doubled
+# standardisation changes the update.
+MEAN = (3.0, -2.0, 0.5, 10.0)
+STD = (2.0, 0.5, 4.0, 0.1)
 # A large tau makes one Polyak step clearly visible.
-SMALL = td3_bc.TD3BCConfig(hidden_dims=(32, 32), batch_size=64, tau=0.2)
+SMALL = td3_bc.TD3BCConfig(hidden_dims=(32, 32), batch_size=64, tau=0.2,
+                           observation_mean=MEAN, observation_std=STD)
 
 
 def np_actor_loss(q, pi, a, alpha):
@@ -151,7 +159,10 @@ def reference(state, data):
   adam = common.adam(3e-4)
   _, k_batch, k_noise = jax.random.split(state.key, 3)
   batch = common.sample_batch(data, k_batch, 64)
-  s, a, s2 = batch.observations, batch.actions, batch.next_observations
+  # The paper's state normalisation, of s and s' alike.
+  standardise = lambda x: (x - np.asarray(MEAN)) / np.asarray(STD)
+  s, a = standardise(batch.observations), batch.actions
+  s2 = standardise(batch.next_observations)
   # Target policy smoothing with the target actor, then the clipped double Q.
   noise = jnp.clip(0.2 * jax.random.normal(k_noise, a.shape), -0.5, 0.5)
   a2 = jnp.clip(jnp.tanh(actor.apply(state.target_actor_params, s2)) + noise,
@@ -205,10 +216,54 @@ def test_one_update_follows_the_equations(setup, fast_compile):
     (dict(tau=1.5), 'tau'), (dict(ensemble_size=0), 'ensemble_size'),
     (dict(batch_size=0), 'batch_size'), (dict(hidden_dims=(32, 0)),
                                          'hidden_dims'),
-    (dict(actor_lr=0.0), 'actor_lr')])
+    (dict(actor_lr=0.0), 'actor_lr'),
+    (dict(normalize_observations=False), 'normalize_observations is False'),
+    (dict(observation_std=None), 'both be set'),
+    (dict(observation_std=STD[:3]), 'both be set'),
+    (dict(observation_std=(1.0, 0.0, 1.0, 1.0)), 'std finite and > 0'),
+    (dict(observation_mean=(float('nan'), 0.0, 0.0, 0.0)), 'mean must be'),
+    (dict(observation_mean=None, observation_std=None),
+     'config_for_dataset'),
+    (dict(observation_mean=MEAN[:2] * 3, observation_std=STD[:2] * 3),
+     'have 6 dimensions, the observations 4')])
 def test_invalid_configs_fail_clearly(changes, match):
   with pytest.raises(ValueError, match=match):
     td3_bc.make(dataclasses.replace(SMALL, **changes), OBS, ACT)
+
+
+def test_config_for_dataset_measures_the_papers_statistics():
+  rng = np.random.default_rng(5)
+  observations = rng.normal(size=(300, OBS)) * [1, 5, 0.01, 3] + [0, 4, 1, -9]
+  observations[:, 2] = 7.0  # a constant dimension: std 0, then eps
+  data = dataset_from_numpy(observations, rng.uniform(-1, 1, (300, ACT)),
+                            rng.normal(size=300), rng.normal(size=(300, OBS)),
+                            np.zeros(300, bool), np.zeros(300, bool))
+  base = dataclasses.replace(SMALL, observation_mean=None,
+                             observation_std=None)
+  config = td3_bc.config_for_dataset(base, data)
+  x = np.asarray(data.observations, np.float64)  # the float32 data trained on
+  np.testing.assert_allclose(config.observation_mean, x.mean(0), rtol=1e-12)
+  np.testing.assert_allclose(config.observation_std,
+                             np.sqrt(((x - x.mean(0)) ** 2).mean(0)) + 1e-3,
+                             rtol=1e-12)
+  assert config.observation_std[2] == pytest.approx(1e-3)
+  # Plain floats: config.json stores them and a reload compares them.
+  assert all(type(v) is float for v in config.observation_mean)
+  assert algos.config_for_dataset(td3_bc, base, data) == config
+  plain = dataclasses.replace(base, normalize_observations=False)
+  assert td3_bc.config_for_dataset(plain, data) is plain
+
+
+def test_the_policy_standardises_raw_observations(setup):
+  algo, _, _, init = setup
+  params = jax.tree_util.tree_map(lambda x: x[0],
+                                  init(train.seed_keys(3, 2)).actor_params)
+  obs = RNG.normal(size=(9, OBS)).astype(np.float32) * 3 + 5
+  actor = networks.MLP(SMALL.hidden_dims, ACT)
+  expected = np.tanh(actor.apply(params, (obs - np.asarray(MEAN, np.float32))
+                                 / np.asarray(STD, np.float32)))
+  np.testing.assert_allclose(algo.policy(params, obs), expected, rtol=1e-5,
+                             atol=1e-6)
 
 
 def test_defaults_are_the_papers():
@@ -220,3 +275,4 @@ def test_defaults_are_the_papers():
                                                              256)
   assert c.actor_lr == c.critic_lr == 3e-4
   assert c.hidden_dims == (256, 256, 256)
+  assert c.normalize_observations and c.observation_mean is None
