@@ -61,7 +61,8 @@ def main(argv):
   u = mean + std * rng.standard_normal(mean.shape)
 
   def sample(params, obs, key):
-    m, ls = actor.apply(params, obs)
+    # Environment observations, standardised as in training when it was on.
+    m, ls = actor.apply(params, run.algorithm.network_observations(obs))
     return jnp.tanh(m + jnp.exp(ls) * jax.random.normal(key, m.shape))
 
   task = run.config['task']

@@ -137,7 +137,7 @@ def time_one(module, config, num_seeds: int, dataset, obs_dim: int,
              unroll: int = 1, num_devices: int = 1) -> dict:
   """Compile + ``chunks`` timed chunks of one (config, seed count), the
   seeds split over ``num_devices`` local devices."""
-  config = algos.config_for_dataset(module, config, dataset)
+  config = algos.config_for_dataset(config, dataset)
   algorithm = module.make(config, obs_dim, act_dim)
   states = train.init_states(algorithm, train.seed_keys(0, num_seeds),
                              num_devices)
@@ -178,8 +178,8 @@ def time_eval(module, config, task: str, episodes: int,
   obs_dim, act_dim = TASK_SIZES['maze2d' if task.startswith('maze2d')
                                 else task]
   # Statistics of stand-in data: their values do not change the rollout's cost.
-  config = algos.config_for_dataset(
-      module, config, synthetic_dataset(1000, obs_dim, act_dim))
+  config = algos.config_for_dataset(config,
+                                    synthetic_dataset(1000, obs_dim, act_dim))
   algorithm = module.make(config, obs_dim, act_dim)
   states = jax.jit(jax.vmap(algorithm.init))(train.seed_keys(0, 1))
   params = algorithm.actor_params(states)

@@ -37,8 +37,8 @@ def main(argv):
   for spec in flags.FLAGS.config:
     module, config = bench.parse_config(spec)
     for num_seeds in (int(s) for s in flags.FLAGS.seeds):
-      algorithm = module.make(
-          algos.config_for_dataset(module, config, dataset), obs_dim, act_dim)
+      algorithm = module.make(algos.config_for_dataset(config, dataset),
+                              obs_dim, act_dim)
       states = jax.jit(jax.vmap(algorithm.init))(train.seed_keys(0, num_seeds))
       chunk = train.make_train_chunk(algorithm.update, steps)
       compiled = chunk.lower(states, dataset).compile()

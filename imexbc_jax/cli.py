@@ -167,9 +167,10 @@ flags.DEFINE_float('policy_noise', None, 'TD3+BC: std of the target policy '
 flags.DEFINE_float('noise_clip', None, 'TD3+BC: clip of the smoothing noise.')
 flags.DEFINE_integer('policy_delay', None, 'TD3+BC: critic updates per actor '
                      'and target update.')
-flags.DEFINE_bool('normalize_observations', None, 'TD3+BC: standardise '
-                  'observations by the dataset\'s mean and std (the paper\'s '
-                  'default; stored in config.json).')
+flags.DEFINE_bool('normalize_observations', None, 'Standardise observations '
+                  'by the dataset\'s mean and std + 1e-3 for every network '
+                  '(statistics stored in config.json). Default: on for '
+                  'td3_bc (its paper), off for the others.')
 
 FLAGS = flags.FLAGS
 
@@ -392,6 +393,7 @@ def _prepare_workdir(run, identity: dict) -> bool:
   identity) is refused unless --overwrite.
   """
   from imexbc_jax import checkpoint  # pylint: disable=g-import-not-at-top
+  from imexbc_jax.algos import common  # pylint: disable=g-import-not-at-top
   workdir = run.workdir
   marker = os.path.join(workdir, 'config.json')
   if not os.path.exists(marker):
@@ -407,6 +409,8 @@ def _prepare_workdir(run, identity: dict) -> bool:
   # Workdirs written before --first_seed existed trained seeds from 0.
   if isinstance(previous.get('run'), dict):
     previous['run'].setdefault('first_seed', 0)
+  if isinstance(previous.get('algo_config'), dict):
+    common.fill_pre_normalization_fields(previous['algo_config'])
   # The train-state layout first: when it differs, no other setting can make
   # the checkpoints restorable.
   if previous.get('state_format') != identity['state_format']:
@@ -497,10 +501,9 @@ def run_training() -> dict:
 
   _check_cpu_eval_batch(env, run.seeds * run.eval_episodes)
   from imexbc_jax import algos  # pylint: disable=g-import-not-at-top
-  try:
-    algo_config = algos.config_for_dataset(module, algo_config, dataset)
-  except ValueError as e:
-    raise UserError(f'{info.name}: {e}') from None
+  # The observation statistics, when normalising: part of the config, so
+  # config.json and the run identity hold them.
+  algo_config = algos.config_for_dataset(algo_config, dataset)
   algorithm = module.make(algo_config, obs_dim, act_dim)
   try:
     train_data = algorithm.prepare_dataset(dataset)

@@ -19,6 +19,7 @@ import numpy as np
 from imexbc_jax import algos
 from imexbc_jax import checkpoint as checkpoint_lib
 from imexbc_jax import train
+from imexbc_jax.algos import common
 from imexbc_jax.data import registry
 from imexbc_jax.types import Dataset
 
@@ -78,12 +79,12 @@ def load_run(workdir: str, step: Optional[int] = None) -> LoadedRun:
       raise RunError(f'{workdir} has no checkpoint at step {step}; it has '
                      f'{", ".join(map(str, sorted(steps)))}')
     module = algos.get(identity['algo'])
-    algo_config = _algo_config(module, identity['algo_config'])
+    algo_config = _algo_config(module, common.fill_pre_normalization_fields(
+        dict(identity['algo_config'])))
     obs_dim, act_dim = config['obs_dim'], config['act_dim']
     try:
       algorithm = module.make(algo_config, obs_dim, act_dim)
     except ValueError as e:
-      # E.g. a TD3+BC run of a version that stored no observation statistics.
       raise RunError(f'{workdir}: its config.json does not rebuild the '
                      f'algorithm ({e}); evaluate it with the version that '
                      f'trained it') from None
@@ -103,15 +104,18 @@ def load_run(workdir: str, step: Optional[int] = None) -> LoadedRun:
 
 
 def run_dataset(run: LoadedRun) -> Dataset:
-  """The dataset ``run`` trained on: the file it read if that is still there,
-  else its dataset name (which finds or makes a generated dataset).
+  """The dataset ``run`` trained on, as its networks saw it (after the
+  algorithm's ``prepare_dataset``: standardised observations, IQL's scaled
+  rewards): read from the file it read if that is still there, else found or
+  made from its dataset name.
 
   Raises:
     DatasetError (a ValueError) or OSError, with one line, as registry does.
   """
   path = run.config.get('dataset_path')
   source = path if path and os.path.exists(path) else run.config['dataset']
-  return registry.load(registry.resolve(source, run.config['task']))
+  return run.algorithm.prepare_dataset(
+      registry.load(registry.resolve(source, run.config['task'])))
 
 
 def numpy_policy(workdir: str, seed: int = 0,

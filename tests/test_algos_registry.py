@@ -52,7 +52,7 @@ def test_algorithm_fits_the_shared_loop(name):
   module = algos.get(name)
   assert module.NAME == name
   data = _dataset()
-  config = algos.config_for_dataset(module, _small(module), data)
+  config = algos.config_for_dataset(_small(module), data)
   # Only TD3+BC takes settings from the data (its observation statistics).
   assert (config != _small(module)) == (name == 'td3_bc')
   algorithm = module.make(config, OBS, ACT)
@@ -82,12 +82,57 @@ def test_algorithm_fits_the_shared_loop(name):
   assert np.all(np.abs(np.asarray(actions)) <= 1.0)
   np.testing.assert_array_equal(
       np.asarray(actions), np.asarray(act(algorithm.actor_params(states), obs)))
-  # Only IQL changes the data before training (its reward scaling).
+  # By default only IQL (its reward scaling) and TD3+BC (its state
+  # normalisation) change the data before training.
   prepared = algorithm.prepare_dataset(data)
   same = jax.tree_util.tree_map(
       lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b))),
       prepared, data)
-  assert all(jax.tree_util.tree_leaves(same)) == (name != 'iql'), same
+  assert all(jax.tree_util.tree_leaves(same)) == (
+      name not in ('iql', 'td3_bc')), same
+
+
+@pytest.mark.parametrize('name', NAMES)
+def test_every_algorithm_can_standardise_observations(name):
+  """normalize_observations: the dataset standardised once (s, s' and the
+  initial states, other fields as the method prepares them) and the policy
+  given raw observations equal to the plain policy on standardised ones."""
+  module = algos.get(name)
+  data = _dataset()
+  raw = np.asarray(data.observations, np.float64) * [1, 3, 0.1, 10, 2] + [
+      5, -1, 0, 2, 40]
+  data = data.replace(observations=jnp.asarray(raw, jnp.float32),
+                      next_observations=data.next_observations * 4 - 3,
+                      initial_observations=data.initial_observations + 7)
+  plain_config = dataclasses.replace(_small(module),
+                                     normalize_observations=False)
+  on = algos.config_for_dataset(
+      dataclasses.replace(plain_config, normalize_observations=True), data)
+  x = np.asarray(data.observations, np.float64)
+  mean, std = x.mean(0), x.std(0) + 1e-3
+  np.testing.assert_allclose(on.observation_mean, mean, rtol=1e-10)
+  np.testing.assert_allclose(on.observation_std, std, rtol=1e-10)
+  normalized, plain = module.make(on, OBS, ACT), module.make(plain_config,
+                                                             OBS, ACT)
+  prepared, unnormalized = (normalized.prepare_dataset(data),
+                            plain.prepare_dataset(data))
+  standardize = lambda o: (np.asarray(o, np.float64) - mean) / std
+  for field in ('observations', 'next_observations', 'initial_observations'):
+    np.testing.assert_allclose(getattr(prepared, field),
+                               standardize(getattr(data, field)), rtol=1e-5,
+                               atol=1e-5)
+  for field in ('actions', 'rewards', 'dones', 'episode_starts'):
+    np.testing.assert_array_equal(getattr(prepared, field),
+                                  getattr(unnormalized, field))
+  params = normalized.actor_params(normalized.init(jax.random.key(2)))
+  obs = jnp.asarray(raw[:6], jnp.float32)
+  np.testing.assert_allclose(
+      normalized.policy(params, obs),
+      plain.policy(params, jnp.asarray(standardize(obs), jnp.float32)),
+      rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(normalized.network_observations(obs),
+                             standardize(obs), rtol=1e-5, atol=1e-5)
+  np.testing.assert_array_equal(plain.network_observations(obs), obs)
 
 
 def test_every_algorithm_uses_per_array_adam():
@@ -97,7 +142,7 @@ def test_every_algorithm_uses_per_array_adam():
   for name in NAMES:
     module = algos.get(name)
     algorithm = module.make(
-        algos.config_for_dataset(module, _small(module), _dataset()), OBS, ACT)
+        algos.config_for_dataset(_small(module), _dataset()), OBS, ACT)
     state = jax.eval_shape(algorithm.init, jax.random.key(0))
     opt_states = [getattr(state, f) for f in state.__dataclass_fields__
                   if f.endswith('opt_state')]

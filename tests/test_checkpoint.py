@@ -260,16 +260,31 @@ def test_a_part_of_a_run_equals_those_seeds_of_the_whole_run(
   assert 'run.first_seed was 1 there and is 0 now' in _error_line(other)
 
   # A workdir written before --first_seed existed (no first_seed in its
-  # identity) is the same run as --first_seed=0: it resumes, here to "done".
+  # identity) is the same run as --first_seed=0, and one written before
+  # --normalize_observations (no such fields) trained on raw observations:
+  # it resumes, here to "done", and loads.
   old_dir = tmp_path / 'old'
   shutil.copytree(whole_dir, old_dir)
   config = json.loads((old_dir / 'config.json').read_text())
   del config['identity']['run']['first_seed']
+  for name in ('normalize_observations', 'observation_mean',
+               'observation_std'):
+    del config['identity']['algo_config'][name]
   (old_dir / 'config.json').write_text(json.dumps(config))
   again = _run([f'--dataset={data_file}', '--env=maze2d-umaze', *TINY,
                 f'--workdir={old_dir}'], tmp_path)
   assert again.returncode == 2
   assert 'finished at step 40' in again.stderr
+  np.testing.assert_array_equal(
+      policy.numpy_policy(str(old_dir), seed=1)(obs),
+      policy.numpy_policy(str(whole_dir), seed=1)(obs))
+  # The same run with normalisation on is another run.
+  normalized = _run([f'--dataset={data_file}', '--env=maze2d-umaze', *TINY,
+                     f'--workdir={old_dir}', '--normalize_observations'],
+                    tmp_path)
+  assert normalized.returncode == 2
+  assert ('algo_config.normalize_observations was False there and is True '
+          'now') in _error_line(normalized)
 
 def _tiny_imbc():
   import dataclasses  # pylint: disable=g-import-not-at-top

@@ -107,8 +107,6 @@ BAD_INPUTS = [
     (['--keep_checkpoints=0'], 'keep_checkpoints'),
     (['--unroll=0'], '--unroll must be >= 1'),
     (['--reward_scaling=none'], '--reward_scaling does not apply'),
-    (['--nonormalize_observations'],
-     '--normalize_observations does not apply'),
     (['--algo=iql', '--dataset={tmp}/hopper-zerorewards.hdf5'],
      'episodes of different returns'),
 ]

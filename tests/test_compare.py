@@ -191,9 +191,11 @@ def test_sweep_runs_a_baseline_in_two_parts(tmp_path):
   import jax  # pylint: disable=g-import-not-at-top
   from imexbc_jax import networks  # pylint: disable=g-import-not-at-top
   from imexbc_jax import policy  # pylint: disable=g-import-not-at-top
+  from imexbc_jax.data import registry  # pylint: disable=g-import-not-at-top
   run_dir = str(tmp_path / 'runs' / 'td3_bc__maze-tiny__seeds1-1')
   loaded = policy.load_run(run_dir)
-  observations = np.asarray(policy.run_dataset(loaded).observations)
+  observations = np.asarray(registry.load(registry.resolve(
+      str(data), 'maze2d-umaze')).observations)
   algo_config = loaded.config['identity']['algo_config']
   mean = observations.astype(np.float64).mean(0)
   std = observations.astype(np.float64).std(0) + 1e-3
@@ -205,6 +207,10 @@ def test_sweep_runs_a_baseline_in_two_parts(tmp_path):
       params, ((obs - mean) / std).astype(np.float32)))
   np.testing.assert_allclose(policy.numpy_policy(run_dir, seed=1)(obs),
                              expected, rtol=1e-4, atol=1e-5)
+  # run_dataset gives the data as the networks saw it.
+  np.testing.assert_allclose(policy.run_dataset(loaded).observations,
+                             (observations - mean) / std, rtol=1e-4,
+                             atol=1e-5)
 
 
 def test_sweep_runs_a_baseline_on_two_devices(tmp_path):
@@ -252,7 +258,9 @@ def test_ablation_flagfiles_build_their_config(name):
                   imbc_topk1=dict(ensemble_size=10, topk=1),
                   imbc_topk3=dict(ensemble_size=10, topk=3),
                   imbc_topkN=dict(ensemble_size=10, topk=10),
-                  exbc_dice_alpha10=dict(dice_alpha=10.0))[name]
+                  exbc_dice_alpha10=dict(dice_alpha=10.0),
+                  imbc_normalized=dict(normalize_observations=True),
+                  exbc_normalized=dict(normalize_observations=True))[name]
   assert module.NAME == name.split('_')[0]
   for field, value in expected.items():
     assert getattr(config, field) == value, (name, field)

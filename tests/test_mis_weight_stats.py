@@ -7,6 +7,7 @@ import os
 import re
 import subprocess
 import sys
+import types
 
 import jax
 import numpy as np
@@ -96,17 +97,20 @@ def test_a_workdir_without_an_exbc_run_is_one_error_line(tmp_path):
 
 def test_run_dataset_reads_the_runs_file_else_its_dataset_name(tmp_path):
   """policy.run_dataset, which both diagnostics scripts use to reload a run's
-  data: the file the run read while it exists, its --dataset once it is gone."""
+  data: the file the run read while it exists, its --dataset once it is gone,
+  each as the algorithm prepared it for training."""
   read, named = tmp_path / 'read.hdf5', tmp_path / 'named.hdf5'
   cli_helpers.write_d4rl_file(read, n=100, obs_dim=4, act_dim=2, seed=1)
   cli_helpers.write_d4rl_file(named, n=150, obs_dim=4, act_dim=2, seed=2)
+  shifted = types.SimpleNamespace(prepare_dataset=lambda d: d.replace(
+      observations=d.observations + 1.0))
   run = policy.LoadedRun(
       config=dict(dataset_path=str(read), dataset=str(named),
                   task='maze2d-umaze'),
-      algorithm=None, step=0, actor_params=None, obs_dim=4, act_dim=2,
+      algorithm=shifted, step=0, actor_params=None, obs_dim=4, act_dim=2,
       states=None)
   np.testing.assert_array_equal(policy.run_dataset(run).observations,
-                                d4rl.load_d4rl(read).observations)
+                                d4rl.load_d4rl(read).observations + 1.0)
   os.remove(read)
   np.testing.assert_array_equal(policy.run_dataset(run).observations,
-                                d4rl.load_d4rl(named).observations)
+                                d4rl.load_d4rl(named).observations + 1.0)

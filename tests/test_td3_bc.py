@@ -151,7 +151,8 @@ def test_actor_and_targets_move_only_on_delayed_steps(setup):
 
 
 def reference(state, data):
-  """One TD3+BC update at a delayed step, written out from the paper."""
+  """One TD3+BC update at a delayed step, written out from the paper, on the
+  raw dataset."""
   tau = SMALL.tau
   actor = networks.MLP(SMALL.hidden_dims, ACT)
   critic = networks.StateActionScalar(SMALL.hidden_dims)
@@ -193,14 +194,16 @@ def reference(state, data):
 
 
 def test_one_update_follows_the_equations(setup, fast_compile):
-  _, step, data, init = setup
+  algo, step, raw, init = setup
+  # The pipeline the CLI runs: the dataset standardised once, then updates.
+  data = algo.prepare_dataset(raw)
   states = init(train.seed_keys(4, 2))
   # Targets unlike the online networks, so that using the wrong one shows.
   scale = lambda t: jax.tree_util.tree_map(lambda x: 1.3 * x, t)
   states = states.replace(target_critic_params=scale(states.critic_params),
                           target_actor_params=scale(states.actor_params))
   expected = fast_compile(jax.jit(jax.vmap(reference, in_axes=(0, None))),
-                          states, data)(states, data)
+                          states, raw)(states, raw)
   new, _ = step(states, data)  # step 0: a delayed step; donates ``states``
   got = (new.critic_params, new.actor_params, new.target_critic_params,
          new.target_actor_params)
@@ -240,7 +243,7 @@ def test_config_for_dataset_measures_the_papers_statistics():
                             np.zeros(300, bool), np.zeros(300, bool))
   base = dataclasses.replace(SMALL, observation_mean=None,
                              observation_std=None)
-  config = td3_bc.config_for_dataset(base, data)
+  config = algos.config_for_dataset(base, data)
   x = np.asarray(data.observations, np.float64)  # the float32 data trained on
   np.testing.assert_allclose(config.observation_mean, x.mean(0), rtol=1e-12)
   np.testing.assert_allclose(config.observation_std,
@@ -249,9 +252,8 @@ def test_config_for_dataset_measures_the_papers_statistics():
   assert config.observation_std[2] == pytest.approx(1e-3)
   # Plain floats: config.json stores them and a reload compares them.
   assert all(type(v) is float for v in config.observation_mean)
-  assert algos.config_for_dataset(td3_bc, base, data) == config
   plain = dataclasses.replace(base, normalize_observations=False)
-  assert td3_bc.config_for_dataset(plain, data) is plain
+  assert algos.config_for_dataset(plain, data) is plain
 
 
 def test_the_policy_standardises_raw_observations(setup):

@@ -1,9 +1,10 @@
-"""Pieces every ensemble actor-critic here shares: config checks, state
-initialisation, batch sampling, the eq. 8 critic step, the eq. 7 temperature
-step and optimiser application."""
+"""Pieces every ensemble actor-critic here shares: config checks, the
+optional state normalisation, state initialisation, batch sampling, the eq. 8
+critic step, the eq. 7 temperature step and optimiser application."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, NamedTuple, Callable, Optional, Tuple
 
 import flax.linen as nn
@@ -24,6 +25,11 @@ def dataset_unchanged(dataset: Dataset) -> Dataset:
   return dataset
 
 
+def observations_unchanged(observations: jax.Array) -> jax.Array:
+  """The ``network_observations`` of a method without state normalisation."""
+  return observations
+
+
 class Algorithm(NamedTuple):
   """The pure functions of one algorithm, built for fixed sizes."""
   name: str
@@ -38,6 +44,110 @@ class Algorithm(NamedTuple):
   # raises ValueError (one line) for data it cannot prepare. Evaluation
   # always scores the environment's own rewards.
   prepare_dataset: Callable[[Dataset], Dataset] = dataset_unchanged
+  # Raw environment observations -> what the networks see (the state
+  # normalisation, when on). ``policy`` applies it itself; it is for code that
+  # applies a run's networks directly (diagnostics).
+  network_observations: Callable[[jax.Array], jax.Array] = (
+      observations_unchanged)
+
+
+# Added to each observation dimension's std (TD3+BC's code), so that a
+# constant dimension maps to 0 rather than dividing by 0.
+OBSERVATION_STD_EPS = 1e-3
+
+
+@dataclasses.dataclass(frozen=True)
+class ObservationNormalization:
+  """Config fields of every algorithm: standardise observations by the
+  dataset's mean and std + OBSERVATION_STD_EPS per dimension, for every
+  network, s and s' alike (TD3+BC's state normalisation). The statistics
+  are fixed by the data, so they are config, not train state:
+  ``config_for_dataset`` measures them, config.json keeps them, and a
+  reloaded run normalises exactly as training did."""
+  normalize_observations: bool = False
+  observation_mean: Optional[Tuple[float, ...]] = None
+  observation_std: Optional[Tuple[float, ...]] = None
+
+
+def config_for_dataset(config, dataset: Dataset):
+  """``config`` with the observation statistics of ``dataset`` (mean, and std
+  + OBSERVATION_STD_EPS, over its ``observations`` in float64), or ``config``
+  itself when it does not normalise."""
+  if not config.normalize_observations:
+    return config
+  observations = np.asarray(dataset.observations, np.float64)
+  return dataclasses.replace(
+      config,
+      observation_mean=tuple(float(v) for v in observations.mean(axis=0)),
+      observation_std=tuple(float(v) for v in observations.std(axis=0)
+                            + OBSERVATION_STD_EPS))
+
+
+def fill_pre_normalization_fields(algo_config: dict) -> dict:
+  """A stored config (config.json's algo_config) of a version before
+  ``normalize_observations`` existed: those runs, TD3+BC's included, trained
+  on raw observations. Fills the fields in place and returns the dict."""
+  algo_config.setdefault('normalize_observations', False)
+  algo_config.setdefault('observation_mean', None)
+  algo_config.setdefault('observation_std', None)
+  return algo_config
+
+
+def _observation_affine(config, obs_dim: int):
+  """(mean, std) as float32 arrays, or None without normalisation."""
+  mean, std = config.observation_mean, config.observation_std
+  if not config.normalize_observations:
+    if mean is not None or std is not None:
+      raise ValueError('observation_mean/std are set but '
+                       'normalize_observations is False; drop the statistics '
+                       'or normalise')
+    return None
+  if mean is None and std is None:
+    raise ValueError('normalize_observations needs the dataset\'s '
+                     'observation statistics: build the config with '
+                     'common.config_for_dataset(config, dataset) (the CLI '
+                     'does), or set normalize_observations=False')
+  if mean is None or std is None or len(mean) != len(std):
+    raise ValueError('observation_mean and observation_std must both be set, '
+                     'with one value per observation dimension')
+  if len(mean) != obs_dim:
+    raise ValueError(f'the observation statistics have {len(mean)} '
+                     f'dimensions, the observations {obs_dim}; measure them '
+                     f'on this dataset with common.config_for_dataset')
+  if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))
+          and np.all(np.asarray(std) > 0)):
+    raise ValueError('observation_mean must be finite and observation_std '
+                     'finite and > 0')
+  return jnp.asarray(mean, jnp.float32), jnp.asarray(std, jnp.float32)
+
+
+def with_observation_normalization(algorithm: Algorithm,
+                                   obs_dim: int) -> Algorithm:
+  """``algorithm`` training on standardised observations when its config says
+  so: ``prepare_dataset`` standardises the dataset once (observations, next
+  and initial observations), ``policy`` standardises what it is given.
+
+  Raises:
+    ValueError: (one line) statistics missing, of another size, or invalid.
+  """
+  affine = _observation_affine(algorithm.config, obs_dim)
+  if affine is None:
+    return algorithm
+  mean, std = affine
+  standardize = lambda observations: (observations - mean) / std
+  prepare_inner, policy_inner = algorithm.prepare_dataset, algorithm.policy
+
+  def prepare_dataset(dataset: Dataset) -> Dataset:
+    dataset = prepare_inner(dataset)
+    return dataset.replace(
+        observations=standardize(dataset.observations),
+        next_observations=standardize(dataset.next_observations),
+        initial_observations=standardize(dataset.initial_observations))
+
+  return algorithm._replace(
+      policy=lambda params, observations: policy_inner(
+          params, standardize(observations)),
+      prepare_dataset=prepare_dataset, network_observations=standardize)
 
 
 def episode_returns(rewards: np.ndarray,

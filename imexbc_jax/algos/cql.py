@@ -48,7 +48,7 @@ NAME = 'cql'
 
 
 @dataclasses.dataclass(frozen=True)
-class CQLConfig:
+class CQLConfig(common.ObservationNormalization):
   """CQL(H) hyper-parameters for D4RL gym locomotion.
 
   Sources (paper Appendix F, with the values as set in the authors' released
@@ -313,6 +313,7 @@ def make(config: CQLConfig, obs_dim: int, act_dim: int) -> Algorithm:
                    **actor_metrics)
     return new_state, metrics
 
-  return Algorithm(name=NAME, config=config, init=init, update=update,
-                   policy=common.tanh_gaussian_mode(actor),
-                   actor_params=lambda s: s.actor_params)
+  return common.with_observation_normalization(
+      Algorithm(name=NAME, config=config, init=init, update=update,
+                policy=common.tanh_gaussian_mode(actor),
+                actor_params=lambda s: s.actor_params), obs_dim)

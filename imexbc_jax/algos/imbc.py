@@ -31,7 +31,7 @@ NAME = 'imbc'
 
 
 @dataclasses.dataclass(frozen=True)
-class ImBCConfig:
+class ImBCConfig(common.ObservationNormalization):
   """ImBC hyper-parameters. Paper values: N=10, K=3, lambda=0.5, gamma=0.99,
   batch 256; the rest are this project's choices (BUILD_NOTES.md says why)."""
   ensemble_size: int = 10
@@ -219,6 +219,7 @@ def make(config: ImBCConfig, obs_dim: int, act_dim: int) -> Algorithm:
                    **disc_metrics, **actor_metrics)
     return new_state, metrics
 
-  return Algorithm(name=NAME, config=config, init=init, update=update,
-                   policy=common.tanh_gaussian_mode(actor),
-                   actor_params=lambda s: s.actor_params)
+  return common.with_observation_normalization(
+      Algorithm(name=NAME, config=config, init=init, update=update,
+                policy=common.tanh_gaussian_mode(actor),
+                actor_params=lambda s: s.actor_params), obs_dim)

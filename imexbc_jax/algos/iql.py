@@ -54,7 +54,7 @@ REWARD_SCALINGS = ('return_range', 'none')
 
 
 @dataclasses.dataclass(frozen=True)
-class IQLConfig:
+class IQLConfig(common.ObservationNormalization):
   """IQL hyper-parameters: the paper's locomotion values (its experimental
   details: Adam at 3e-4 for all networks, gamma 0.99, tau 0.005, expectile
   0.7, beta 3.0, exponentiated advantages clipped at 100, twin critics).
@@ -250,7 +250,8 @@ def make(config: IQLConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
   prepare = (common.scale_rewards_by_return_range
              if config.reward_scaling == 'return_range'
              else common.dataset_unchanged)
-  return common.Algorithm(name=NAME, config=config, init=init, update=update,
-                          policy=common.tanh_gaussian_mode(actor),
-                          actor_params=lambda s: s.actor_params,
-                          prepare_dataset=prepare)
+  return common.with_observation_normalization(
+      common.Algorithm(name=NAME, config=config, init=init, update=update,
+                       policy=common.tanh_gaussian_mode(actor),
+                       actor_params=lambda s: s.actor_params,
+                       prepare_dataset=prepare), obs_dim)

@@ -37,7 +37,7 @@ NAME = 'sac_n'
 
 
 @dataclasses.dataclass(frozen=True)
-class SACNConfig:
+class SACNConfig(common.ObservationNormalization):
   """SAC-N hyper-parameters for D4RL MuJoCo (An et al. 2021, appendix).
 
   The paper tunes N per task (from 10 up to 500 for hopper); 10 is the
@@ -207,6 +207,7 @@ def _make(config: SACNConfig, obs_dim: int, act_dim: int, name: str,
                    **actor_metrics)
     return new_state, metrics
 
-  return common.Algorithm(name=name, config=config, init=init, update=update,
-                          policy=common.tanh_gaussian_mode(actor),
-                          actor_params=lambda s: s.actor_params)
+  return common.with_observation_normalization(
+      common.Algorithm(name=name, config=config, init=init, update=update,
+                       policy=common.tanh_gaussian_mode(actor),
+                       actor_params=lambda s: s.actor_params), obs_dim)

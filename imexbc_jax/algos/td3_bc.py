@@ -11,10 +11,8 @@ on device:
           the just-updated critics
   targets Polyak averaging of the actor and the critics.
 Actor and critics see observations standardised by the dataset's mean and
-std + 1e-3 (the paper's state normalisation), a fixed affine map held in
-the config: ``config_for_dataset(config, dataset)`` measures it, the CLI
-applies it before ``make``, and config.json keeps it, so the evaluation
-policy and a reloaded run normalise exactly as training did.
+std + 1e-3, the paper's state normalisation: on by default here
+(``normalize_observations``; ``common.with_observation_normalization``).
 The actor step, its Adam state and both target updates are kept only on
 steps with ``step % policy_delay == 0`` (steps 0, d, 2d, ...: the reference
 code counts from 1 and updates on steps d, 2d, ...). They are computed on
@@ -25,20 +23,19 @@ Deviation from the paper:
 - Three hidden layers of 256 for actor and critics (the shared comparison
   protocol); the paper uses two.
 
-Public: ``default_config()``, ``config_for_dataset(config, dataset)``,
-``make(config, obs_dim, act_dim)``, and the pure pieces ``actor_loss``, ``smoothed_target_actions``, ``bellman_target``.
+Public: ``default_config()``, ``make(config, obs_dim, act_dim)``, and the pure
+pieces ``actor_loss``, ``smoothed_target_actions``, ``bellman_target``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Optional, Tuple
+from typing import Any, Tuple
 
 import chex
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from imexbc_jax import losses
@@ -47,13 +44,10 @@ from imexbc_jax.algos import common
 from imexbc_jax.types import Dataset
 
 NAME = 'td3_bc'
-# Added to the std of each observation dimension (the paper's code), so a
-# constant dimension maps to 0 rather than dividing by 0.
-OBSERVATION_STD_EPS = 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
-class TD3BCConfig:
+class TD3BCConfig(common.ObservationNormalization):
   """TD3+BC hyper-parameters: the paper's (alpha 2.5) and TD3's (Adam at 3e-4
   for actor and critics, gamma 0.99, tau 0.005, policy noise 0.2 clipped at
   0.5, policy delay 2, twin critics) as the paper's experimental details list
@@ -75,11 +69,8 @@ class TD3BCConfig:
   noise_clip: float = 0.5
   # Critic updates per actor (and target) update.
   policy_delay: int = 2
-  # Standardise observations by the dataset's statistics (the paper's
-  # default); observation_mean/std hold them, set by config_for_dataset.
+  # The paper standardises states by the dataset's statistics.
   normalize_observations: bool = True
-  observation_mean: Optional[Tuple[float, ...]] = None
-  observation_std: Optional[Tuple[float, ...]] = None
 
   def validate(self) -> 'TD3BCConfig':
     """Raises ValueError with one line for impossible combinations."""
@@ -93,39 +84,11 @@ class TD3BCConfig:
       raise ValueError(f'noise_clip must be >= 0, got {self.noise_clip}')
     if self.policy_delay < 1:
       raise ValueError(f'policy_delay must be >= 1, got {self.policy_delay}')
-    stats = (self.observation_mean, self.observation_std)
-    if any(s is not None for s in stats):
-      if not self.normalize_observations:
-        raise ValueError('observation_mean/std are set but '
-                         'normalize_observations is False; drop the '
-                         'statistics or normalise')
-      if any(s is None for s in stats) or len(stats[0]) != len(stats[1]):
-        raise ValueError('observation_mean and observation_std must both be '
-                         'set, with one value per observation dimension')
-      if not (np.all(np.isfinite(stats[0]))
-              and np.all(np.isfinite(stats[1]))
-              and np.all(np.asarray(stats[1]) > 0)):
-        raise ValueError('observation_mean must be finite and '
-                         'observation_std finite and > 0')
     return self
 
 
 def default_config() -> TD3BCConfig:
   return TD3BCConfig()
-
-
-def config_for_dataset(config: TD3BCConfig, dataset: Dataset) -> TD3BCConfig:
-  """``config`` with the observation statistics of ``dataset`` (its
-  ``observations``: mean and std + OBSERVATION_STD_EPS per dimension, as the
-  paper's code computes them), or unchanged without normalisation."""
-  if not config.normalize_observations:
-    return config
-  observations = np.asarray(dataset.observations, np.float64)
-  mean = observations.mean(axis=0)
-  std = observations.std(axis=0) + OBSERVATION_STD_EPS
-  return dataclasses.replace(
-      config, observation_mean=tuple(float(v) for v in mean),
-      observation_std=tuple(float(v) for v in std)).validate()
 
 
 @flax.struct.dataclass
@@ -184,22 +147,6 @@ def _select(keep, new, old):
 def make(config: TD3BCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
   """Builds TD3+BC's pure init/update for the given observation/action sizes."""
   config.validate()
-  if config.normalize_observations:
-    if config.observation_mean is None:
-      raise ValueError('td3_bc standardises observations by the dataset\'s '
-                       'mean and std: build its config with '
-                       'td3_bc.config_for_dataset(config, dataset) (the CLI '
-                       'does), or set normalize_observations=False')
-    if len(config.observation_mean) != obs_dim:
-      raise ValueError(f'td3_bc observation statistics have '
-                       f'{len(config.observation_mean)} dimensions, the '
-                       f'observations {obs_dim}; measure them on this '
-                       f'dataset with td3_bc.config_for_dataset')
-    loc = jnp.asarray(config.observation_mean, jnp.float32)
-    scale = jnp.asarray(config.observation_std, jnp.float32)
-    normalize = lambda observations: (observations - loc) / scale
-  else:
-    normalize = lambda observations: observations
   actor = networks.MLP(config.hidden_dims, act_dim)
   critic = networks.StateActionScalar(config.hidden_dims)
   actor_opt = common.adam(config.actor_lr)
@@ -244,10 +191,6 @@ def make(config: TD3BCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
   def update(state: TrainState, dataset: Dataset):
     key, k_batch, k_noise = jax.random.split(state.key, 3)
     batch = common.sample_batch(dataset, k_batch, config.batch_size)
-    # The networks see standardised observations from here on.
-    batch = batch.replace(observations=normalize(batch.observations),
-                          next_observations=normalize(
-                              batch.next_observations))
 
     # Critics: target from the target actor with clipped noise.
     noise = config.policy_noise * jax.random.normal(
@@ -295,7 +238,9 @@ def make(config: TD3BCConfig, obs_dim: int, act_dim: int) -> common.Algorithm:
     return new_state, metrics
 
   def policy(actor_params, observations):
-    return pi(actor_params, normalize(observations))
+    return pi(actor_params, observations)
 
-  return common.Algorithm(name=NAME, config=config, init=init, update=update,
-                          policy=policy, actor_params=lambda s: s.actor_params)
+  return common.with_observation_normalization(
+      common.Algorithm(name=NAME, config=config, init=init, update=update,
+                       policy=policy, actor_params=lambda s: s.actor_params),
+      obs_dim)
