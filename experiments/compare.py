@@ -15,8 +15,10 @@ again. Every pair gets the same --steps, --seeds, --eval_every and
 The report (OUT.md, OUT.csv, OUT.png) has, per pair: the final normalised
 score as mean ± standard deviation across seeds, the standard error within
 seeds (of each seed's evaluation mean over its episodes, averaged over
-seeds), the mean over training, and updates/s; the plot has one panel per
-dataset with every method's across-seed mean curve and ±1 std band. A
+seeds), the mean over training, the behaviour policy's score where one
+policy generated the data (``behaviour_score``), and updates/s; the plot has
+one panel per dataset with every method's across-seed mean curve, ±1 std
+band and the behaviour policy's level as a dashed line. A
 dataset whose task has no expert return yet (the generated locomotion data
 before their behaviour policies ship) is reported in raw episode returns,
 its rows marked "return" in the score column.
@@ -176,6 +178,35 @@ def normalisable(summary: dict) -> bool:
   return summary.get('expert_return') is not None
 
 
+def behaviour_score(summary: dict) -> float | None:
+  """The normalised score of the policy that generated the run's data, for
+  the comparison "against the data": a generated medium or expert dataset's
+  installed policy, by the return in its metadata (measured over >= 1000
+  episodes when it was trained); 0 for generated random data, whose R_min is
+  the uniform-random return itself. None for mixtures of policies
+  (medium-replay, medium-expert), files a user brought, and runs without an
+  expert return."""
+  from imexbc_jax.data import behaviour  # pylint: disable=g-import-not-at-top
+  from imexbc_jax.data import registry  # pylint: disable=g-import-not-at-top
+  parts = registry.generated_locomotion_parts(summary.get('dataset', ''))
+  if parts is None or not normalisable(summary):
+    return None
+  task, quality = parts
+  if quality == 'random':
+    return 0.0
+  if quality not in ('medium', 'expert'):
+    return None
+  try:
+    policy = behaviour.load_policy(behaviour.policy_path(task, quality))
+  except behaviour.PolicyError:
+    return None
+  measured = (policy.metadata or {}).get('measured_return') or {}
+  if measured.get('mean') is None:
+    return None
+  r_min, r_max = summary['random_return'], summary['expert_return']
+  return 100.0 * (measured['mean'] - r_min) / (r_max - r_min)
+
+
 def summarize(summary: dict, curves: np.ndarray, normalised: bool) -> dict:
   """The table's numbers for one run: normalised scores, or raw returns
   where the dataset's task has no expert return (e.g. the generated
@@ -196,6 +227,7 @@ def summarize(summary: dict, curves: np.ndarray, normalised: bool) -> dict:
       final_std=float(final.std(ddof=1)) if final.size > 1 else 0.0,
       se_within_seeds=se_within,
       training_mean=float(curves[..., int(normalised)].mean()),
+      behaviour_score=behaviour_score(summary) if normalised else None,
       final_return_mean=summary['final_return_mean'],
       updates_per_second_per_seed=timing.get('updates_per_second_per_seed'),
       seed_updates_per_second=timing.get('seed_updates_per_second'),
@@ -240,8 +272,9 @@ def report(pairs, out: str) -> list[dict]:
     writer.writerows(rows)
   lines = ['| dataset | method | seeds | steps | score | final (mean ± std '
            'across seeds) | SE within seeds | mean over training | '
-           'updates/s per seed | seed-updates/s (per program) | device |',
-           '|' + ' --- |' * 11]
+           'behaviour policy | updates/s per seed | seed-updates/s (per '
+           'program) | device |',
+           '|' + ' --- |' * 12]
   for r in rows:
     lines.append(
         f"| {r['dataset']} | {r['method']} | {r['seeds']}"
@@ -249,8 +282,14 @@ def report(pairs, out: str) -> list[dict]:
         + f" | {r['steps']:,} | {r['score']} | "
         f"{_fmt(r['final_mean'])} ± {_fmt(r['final_std'])} | "
         f"{_fmt(r['se_within_seeds'], '.2f')} | {_fmt(r['training_mean'])} | "
+        f"{'—' if r['behaviour_score'] is None else _fmt(r['behaviour_score'])}"
+        ' | '
         f"{_fmt(r['updates_per_second_per_seed'], ',.0f')} | "
         f"{_fmt(r['seed_updates_per_second'], ',.0f')} | {r['device']} |")
+  if any(r['behaviour_score'] is not None for r in rows):
+    lines.append('\n"behaviour policy": the normalised score of the installed '
+                 'policy that generated the data (its recorded return), '
+                 'the level a method must beat to improve on the data.')
   if not all(normalised.values()):
     lines.append('\n"return": the task has no expert return to normalise by '
                  '(no behaviour policy shipped yet), so the scores are '
@@ -265,11 +304,15 @@ def report(pairs, out: str) -> list[dict]:
   import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
   fig, axes = plt.subplots(1, len(curves), figsize=(6 * len(curves), 4),
                            squeeze=False)
+  behaviour = {r['dataset']: r['behaviour_score'] for r in rows}
   for ax, (dataset, entries) in zip(axes[0], sorted(curves.items())):
     for method, steps, scores in entries:
       centre, spread = scores.mean(axis=1), scores.std(axis=1)
       ax.plot(steps, centre, label=method)
       ax.fill_between(steps, centre - spread, centre + spread, alpha=0.2)
+    if behaviour.get(dataset) is not None:
+      ax.axhline(behaviour[dataset], color='k', linestyle='--', linewidth=1,
+                 label=f'behaviour policy ({behaviour[dataset]:.1f})')
     ax.set_title(f'{dataset} ({entries[0][2].shape[1]} seeds, ±1 std)')
     ax.set_xlabel('gradient steps')
     ax.set_ylabel('normalised score' if normalised[dataset] else 'return')

@@ -264,3 +264,45 @@ def test_ablation_flagfiles_build_their_config(name):
   assert module.NAME == name.split('_')[0]
   for field, value in expected.items():
     assert getattr(config, field) == value, (name, field)
+
+
+def test_behaviour_policy_score_sits_next_to_the_runs(tmp_path):
+  """Generated medium data: the shipped medium policy's recorded return on
+  the run's own scale (read here from the .npz itself); random data: 0; a
+  mixture (medium-replay) and Maze2D: none."""
+  r_min, r_max = 17.9, 3611.9
+  steps = np.array([10, 20])
+  se = np.ones(2)
+  scores = np.full((2, 2), 5.0)
+  for quality in ('medium', 'random', 'medium-replay'):
+    _fake_run(str(tmp_path / 'runs' / f'imbc__hopper-{quality}-mjx-v0'),
+              scores, steps, se, r_min=r_min, r_max=r_max,
+              dataset=f'hopper-{quality}-mjx-v0')
+  _fake_run(str(tmp_path / 'runs' / 'imbc__maze2d-umaze-mjx-v1'), scores,
+            steps, se)
+  out = tmp_path / 'cmp'
+  result = _compare(['--methods=imbc', '--datasets=hopper-medium-mjx-v0,'
+                     'hopper-random-mjx-v0,hopper-medium-replay-mjx-v0,'
+                     'maze2d-umaze-mjx-v1', '--report_only',
+                     f'--root={tmp_path / "runs"}', f'--out={out}'], tmp_path)
+  assert result.returncode == 0, result.stderr[-2000:]
+  with open(str(out) + '.csv') as f:
+    rows = {r['dataset']: r for r in csv.DictReader(f)}
+  policy = os.path.join(REPO, 'imexbc_jax', 'data', 'policies', 'hopper',
+                        'medium.npz')
+  with np.load(policy) as f:
+    measured = json.loads(str(f['metadata_json']))['metadata'][
+        'measured_return']['mean']
+  np.testing.assert_allclose(
+      float(rows['hopper-medium-mjx-v0']['behaviour_score']),
+      100 * (measured - r_min) / (r_max - r_min), rtol=1e-12)
+  assert 20 < float(rows['hopper-medium-mjx-v0']['behaviour_score']) < 40
+  assert float(rows['hopper-random-mjx-v0']['behaviour_score']) == 0.0
+  assert rows['hopper-medium-replay-mjx-v0']['behaviour_score'] == ''
+  assert rows['maze2d-umaze-mjx-v1']['behaviour_score'] == ''
+  table = open(str(out) + '.md').read()
+  line = next(l for l in table.splitlines() if 'hopper-medium-mjx-v0' in l)
+  assert f'| {float(rows["hopper-medium-mjx-v0"]["behaviour_score"]):.1f} |' \
+      in line
+  assert '| — |' in next(l for l in table.splitlines()
+                         if 'medium-replay' in l)

@@ -216,6 +216,24 @@ def test_cache_made_from_replaced_policies_is_regenerated(suite, capsys):
   assert 'unusable' not in capsys.readouterr().err
 
 
+def test_cache_made_by_an_older_generator_is_regenerated(suite, monkeypatch,
+                                                        capsys):
+  """Generator 2 changed the policy math (portable.py), so a file of
+  generator 1 holds other bytes for the same name: remade, never used."""
+  path = registry.resolve('hopper-medium-mjx-v0').path
+  current = _file_bytes(path)
+  with monkeypatch.context() as patch:
+    patch.setattr(generate, 'GENERATOR_VERSION', 'imexbc_jax.data.generate/1')
+    registry.resolve('hopper-medium-mjx-v0')  # Made again, as generator "1".
+  old = _file_bytes(path)
+  capsys.readouterr()
+  with pytest.raises(DatasetError, match='another version of the generator'):
+    registry.resolve('hopper-medium-mjx-v0', generate_if_missing=False)
+  registry.resolve('hopper-medium-mjx-v0')
+  assert 'another version of the generator' in capsys.readouterr().err
+  assert old != current and _file_bytes(path) == current
+
+
 def test_missing_policy_is_one_clear_error(suite):
   with pytest.raises(DatasetError) as e:
     registry.resolve('walker2d-medium-mjx-v0')

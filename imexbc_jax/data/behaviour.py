@@ -28,6 +28,7 @@ from typing import Any, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
+from imexbc_jax.data import portable
 from imexbc_jax.data.d4rl import DatasetError
 
 FORMAT = 'imexbc_jax.behaviour_policy/1'
@@ -41,18 +42,18 @@ class PolicyError(DatasetError):
 
 def _np_activation(name: str):
   if name == 'swish':  # x * sigmoid(x), written to stay finite for large |x|.
-    return lambda x: x * 0.5 * (1.0 + np.tanh(0.5 * x))
+    return lambda x: x * 0.5 * (1.0 + portable.tanh(0.5 * x))
   if name == 'relu':
     return lambda x: np.maximum(x, 0.0)
   if name == 'tanh':
-    return np.tanh
+    return portable.tanh
   if name == 'elu':
-    return lambda x: np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
+    return lambda x: np.where(x > 0, x, portable.expm1(np.minimum(x, 0.0)))
   raise ValueError(f'unknown activation {name!r}; choose one of {ACTIVATIONS}')
 
 
 def _softplus(x):
-  return np.logaddexp(x, 0.0)
+  return portable.softplus(x)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,15 +93,16 @@ class BehaviourPolicy:
   def distribution(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(loc, scale) of the pre-tanh Gaussian, float64, for obs (B, obs).
 
-    The layers use ``einsum(optimize=False)``, not ``@``: BLAS's summation
-    order depends on the batch size, so a row's action would change with the
-    number of envs stepped together (and the chaotic dynamics amplify it),
-    while einsum's loop gives every row the same order.
+    Every operation is :mod:`~imexbc_jax.data.portable`'s, not BLAS's or
+    NumPy's: BLAS's summation order depends on the batch size, so a row's
+    action would change with the number of envs stepped together, and
+    NumPy's tanh differs in the last bit between CPUs; the chaotic dynamics
+    amplify either into different datasets.
     """
     act = _np_activation(self.activation)
     h = (np.asarray(obs, np.float64) - self.obs_mean) / self.obs_std
     for i, (w, b) in enumerate(zip(self.kernels, self.biases)):
-      h = np.einsum('bi,io->bo', h, w.astype(np.float64), optimize=False) + b
+      h = portable.matmul(h, w) + b
       if i < len(self.kernels) - 1:
         h = act(h)
     loc, raw_scale = np.split(h, 2, axis=-1)
@@ -109,7 +111,7 @@ class BehaviourPolicy:
   def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
     """tanh(loc + scale * noise) for obs (B, obs_dim): float32 in [-1, 1]."""
     loc, scale = self.distribution(obs)
-    return np.tanh(loc + scale * np.asarray(noise, np.float64)).astype(
+    return portable.tanh(loc + scale * np.asarray(noise, np.float64)).astype(
         np.float32)
 
   def jax_params(self):

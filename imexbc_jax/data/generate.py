@@ -59,9 +59,10 @@ import mujoco
 from mujoco import batch as mj_batch
 import numpy as np
 
+from imexbc_jax.data import portable
 from imexbc_jax.envs import locomotion
 
-GENERATOR_VERSION = 'imexbc_jax.data.generate/1'
+GENERATOR_VERSION = 'imexbc_jax.data.generate/2'
 BACKENDS = ('mujoco', 'mjx')
 EPISODE_LENGTH = locomotion.EPISODE_LENGTH
 
@@ -277,7 +278,8 @@ class EpisodeSampler:
 
 def _box_muller(u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
   """N(0, 1) samples from two arrays of U[0, 1) samples."""
-  return np.sqrt(-2.0 * np.log1p(-u1)) * np.cos(2.0 * np.pi * u2)
+  # portable's log1p and cos: NumPy's differ in the last bit between CPUs.
+  return np.sqrt(-2.0 * portable.log1p(-u1)) * portable.cos_2pi(u2)
 
 
 class _Schedule:

@@ -64,6 +64,16 @@ def is_generated_name(name: str) -> bool:
   return _NAME.match(name) is not None or _MAZE_NAME.match(name) is not None
 
 
+def generated_locomotion_parts(name: str) -> Optional[tuple[str, str]]:
+  """(task, quality) of a well-formed generated locomotion name, else None."""
+  match = _NAME.match(name)
+  if (match is None or match['task'] not in LOCOMOTION_TASKS
+      or match['quality'] not in GENERATED_QUALITIES
+      or match['ver'] != GENERATED_VERSION):
+    return None
+  return match['task'], match['quality']
+
+
 def file_sha256(path: str) -> str:
   digest = hashlib.sha256()
   with open(path, 'rb') as f:
@@ -94,6 +104,7 @@ _STALE = {
     'policy_sha256': 'it was made from other behaviour policies than the '
                      'installed ones',
     'parts_sha256': 'its medium or expert part has been remade since',
+    'generator': 'it was made by another version of the generator',
 }
 
 
@@ -114,7 +125,8 @@ def cache_problem(path: str,
   checksum means the caching run stopped in between, or the file did not
   come from this cache. A file whose checksum holds is still stale if one of
   ``expected_attrs`` differs: the behaviour policies were retrained (a new
-  policy_sha256), or a medium-expert's parts were remade.
+  policy_sha256), a medium-expert's parts were remade, or the generator
+  changed (a new generator version).
   """
   if not os.path.exists(checksum_path(path)):
     return 'it has no checksum file'
@@ -249,7 +261,8 @@ def _generated_locomotion(task: str, quality: str, generate_if_missing: bool,
     policies = _policies_for(task, quality)
     size = (MEDIUM_REPLAY_SIZE[task] if quality == 'medium-replay'
             else GENERATED_SIZE)
-    expected = {}
+    # A generator change makes other bytes from the same policies and seed.
+    expected = {'generator': generate.GENERATOR_VERSION}
     if policies:
       from imexbc_jax.data import behaviour  # pylint: disable=g-import-not-at-top
       expected['policy_sha256'] = ','.join(
