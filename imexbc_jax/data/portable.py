@@ -17,6 +17,8 @@ to within a few ulp (tested); what matters is that they are the same bits
 everywhere.
 """
 
+import math
+
 import numpy as np
 
 # Cody-Waite split of ln 2 (fdlibm's): LN2_HI has trailing zero bits, so
@@ -30,7 +32,11 @@ _EXP_MAX = 709.782712893384  # log of the largest float64.
 
 # 1/n! for the Taylor series of exp on |r| <= ln2/2 (degree 13: the first
 # omitted term is below 1e-17 there).
-_EXP_COEFFS = tuple(1.0 / np.prod(np.arange(1.0, n + 1)) for n in range(14))
+_EXP_COEFFS = tuple(1.0 / math.factorial(n) for n in range(14))
+# Taylor series of cos and sin in theta^2, to degree 20 and 19: the first
+# omitted terms are below 1e-20 on |theta| <= pi/4.
+_COS_COEFFS = tuple((-1.0) ** i / math.factorial(2 * i) for i in range(11))
+_SIN_COEFFS = tuple((-1.0) ** i / math.factorial(2 * i + 1) for i in range(10))
 
 
 def _horner(x, coeffs):
@@ -116,13 +122,8 @@ def cos_2pi(u):
   q = np.rint(quarters)
   theta = (quarters - q) * _HALF_PI  # In [-pi/4, pi/4].
   t2 = theta * theta
-  # Taylor series of cos and sin to degree 20 and 19 on |theta| <= pi/4.
-  fact = [1.0]
-  for n in range(1, 21):
-    fact.append(fact[-1] * n)
-  cos_t = _horner(t2, tuple((-1.0) ** i / fact[2 * i] for i in range(11)))
-  sin_t = theta * _horner(t2, tuple((-1.0) ** i / fact[2 * i + 1]
-                                    for i in range(10)))
+  cos_t = _horner(t2, _COS_COEFFS)
+  sin_t = theta * _horner(t2, _SIN_COEFFS)
   quadrant = np.mod(q, 4.0)
   return np.select([quadrant == 0, quadrant == 1, quadrant == 2],
                    [cos_t, -sin_t, -cos_t], sin_t)

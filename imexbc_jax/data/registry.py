@@ -66,12 +66,12 @@ def is_generated_name(name: str) -> bool:
 
 def generated_locomotion_parts(name: str) -> Optional[tuple[str, str]]:
   """(task, quality) of a well-formed generated locomotion name, else None."""
-  match = _NAME.match(name)
-  if (match is None or match['task'] not in LOCOMOTION_TASKS
-      or match['quality'] not in GENERATED_QUALITIES
-      or match['ver'] != GENERATED_VERSION):
+  if _NAME.match(name) is None:
     return None
-  return match['task'], match['quality']
+  try:
+    return _parse_generated(name)
+  except DatasetError:
+    return None
 
 
 def file_sha256(path: str) -> str:
