@@ -24,6 +24,12 @@ before their behaviour policies ship) is reported in raw episode returns,
 its rows marked "return" in the score column.
 --report_only skips training and reports what ROOT holds.
 
+--deadline_seconds=D bounds one invocation (a 10-minute device call): no
+pair starts with less than START_RESERVE_SECONDS left, and each one started
+gets --time_limit_seconds of what is left less END_RESERVE_SECONDS (its
+start-up before the training loop, its last chunk, evaluation and
+checkpoint), so it checkpoints in time and the same command resumes it.
+
 --parts=P trains each pair as P self-contained programs over consecutive
 seeds (``--first_seed``; ROOT/METHOD__DATASET__seedsA-B), each equal to those
 seeds of the one program up to float rounding, so that a pair longer than one
@@ -38,6 +44,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 from absl import app
 from absl import flags
@@ -61,8 +68,32 @@ _TRAIN_FLAGS = flags.DEFINE_string('train_flags', '', 'Extra flags for every '
 _ROOT = flags.DEFINE_string('root', None, 'Directory of the run directories.')
 _OUT = flags.DEFINE_string('out', None, 'Report prefix (.md, .csv, .png).')
 _REPORT_ONLY = flags.DEFINE_bool('report_only', False, 'Only report.')
+_DEADLINE = flags.DEFINE_float('deadline_seconds', None, 'Seconds from this '
+                                'command\'s start by which every run has '
+                                'stopped (see the docstring).')
 _PARTS = flags.DEFINE_integer('parts', 1, 'Programs per pair, each training '
                               'consecutive seeds (see the docstring).')
+
+
+# A pair is started only with this much of --deadline_seconds left, and its
+# training loop gets what is left less END_RESERVE_SECONDS: the time limit
+# counts from the loop's start and is checked after a chunk and its
+# evaluation, so it must leave room for the process's start-up (imports, data
+# load) before the loop and for the last chunk, evaluation and checkpoint.
+START_RESERVE_SECONDS = 150
+END_RESERVE_SECONDS = 90
+_START = time.monotonic()
+
+
+def time_limit_flags() -> list[str] | None:
+  """[] without a deadline, the pair's --time_limit_seconds flag with one,
+  or None when too little is left to start a pair."""
+  if _DEADLINE.value is None:
+    return []
+  left = _DEADLINE.value - (time.monotonic() - _START)
+  if left < START_RESERVE_SECONDS:
+    return None
+  return [f'--time_limit_seconds={int(left - END_RESERVE_SECONDS)}']
 
 
 def method_flags(method: str) -> list[str]:
@@ -102,6 +133,11 @@ def train_pair(method: str, dataset: str) -> int:
     if os.path.exists(os.path.join(workdir, 'summary.json')):
       print(f'== {name}: finished earlier', flush=True)
       continue
+    limit = time_limit_flags()
+    if limit is None:
+      print(f'== {name}: not started, too little of --deadline_seconds '
+            'left', flush=True)
+      return 3
     command = [sys.executable, '-m', 'imexbc_jax.cli', *method_flags(method),
                f'--dataset={dataset}', f'--seeds={count}',
                *([f'--first_seed={first}'] if _PARTS.value > 1 else []),
@@ -109,7 +145,7 @@ def train_pair(method: str, dataset: str) -> int:
                f'--eval_episodes={_EVAL_EPISODES.value}',
                f'--workdir={workdir}',
                *([f'--preset={_PRESET.value}'] if _PRESET.value else []),
-               *_TRAIN_FLAGS.value.split()]
+               *_TRAIN_FLAGS.value.split(), *limit]
     print(f'== {name}: {" ".join(command[2:])}', flush=True)
     status = subprocess.run(command, check=False).returncode
     if status:
@@ -325,6 +361,14 @@ def report(pairs, out: str) -> list[dict]:
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f'unexpected arguments: {" ".join(argv[1:])}')
+  if (_DEADLINE.value is not None
+      and '--time_limit_seconds' in _TRAIN_FLAGS.value):
+    raise app.UsageError('--deadline_seconds sets each run\'s '
+                         '--time_limit_seconds; leave it out of '
+                         '--train_flags')
+  if _DEADLINE.value is not None and _DEADLINE.value <= 0:
+    raise app.UsageError(f'--deadline_seconds must be > 0, got '
+                         f'{_DEADLINE.value:g}')
   pairs = [(m, d) for d in _DATASETS.value for m in _METHODS.value]
   failed = []
   if not _REPORT_ONLY.value:

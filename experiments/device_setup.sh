@@ -6,6 +6,8 @@
 #   pip download --only-binary=:all: --python-version 3.12 --implementation cp \
 #     --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
 #     -d .whl/extra 'matplotlib>=3.8,<4' && rm .whl/extra/{numpy,packaging}-*
+# Then rm .whl/mujoco_studio* .whl/pyopengl-*: training, evaluation and the
+# plots never import them, and with them the carry exceeds the 64 MiB limit.
 # A fresh checkout has neither folder (both git-ignored): say how to fill them
 # here rather than fail inside pip on the device.
 for pattern in '.whl/*.whl' '.whl/extra/*.whl'; do

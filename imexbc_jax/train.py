@@ -221,7 +221,10 @@ class _CsvLog:
     if new:
       self._fields = list(rows[0])
     with open(self._path, 'a', newline='') as f:
-      writer = csv.DictWriter(f, fieldnames=self._fields)
+      # A run resumed from a file of an older version keeps that file's
+      # columns, so columns added since are left out of it.
+      writer = csv.DictWriter(f, fieldnames=self._fields,
+                              extrasaction='ignore')
       if new:
         writer.writeheader()
       writer.writerows(rows)
@@ -431,7 +434,11 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
   def run_eval(step):
     t0 = time.time()
     result = evaluate(algorithm.actor_params(states), key_eval)
-    returns = np.asarray(jax.device_get(result.returns))
+    returns, lengths = jax.device_get((result.returns, result.lengths))
+    returns = np.asarray(returns)
+    # Episode lengths tell a policy that falls early from one that stands
+    # still to the time limit, which can return about the same.
+    length_mean = np.asarray(lengths, np.float64).mean(axis=1)
     seconds = time.time() - t0
     mean, se = _summarize_eval(returns)
     record = EvalRecord(step, mean, se, seconds)
@@ -441,7 +448,8 @@ def train(algorithm, dataset: Dataset, run: RunConfig,
       score = score_fn(float(mean[i]))
       rows.append(dict(step=step, seed=run.first_seed + i,
                        return_mean=float(mean[i]), return_se=float(se[i]),
-                       normalized_score=score, episodes=returns.shape[1]))
+                       normalized_score=score, episodes=returns.shape[1],
+                       length_mean=float(length_mean[i])))
     eval_log.write(rows)
     if tb is not None:
       tb.add_scalar('eval/return_mean', float(mean.mean()), step)

@@ -408,3 +408,16 @@ def test_maze_rollout_cells_reports_every_reset_cell(straight_run):
   assert wrong.returncode == 1 and 'start (' not in wrong.stdout
   errors = [l for l in wrong.stderr.splitlines() if 'error:' in l]
   assert len(errors) == 1 and 'maze2d-umaze' in errors[0], wrong.stderr
+
+
+def test_log_of_an_older_run_keeps_its_columns(tmp_path):
+  """A run resumed from an eval.csv written before a column was added (here
+  length_mean) continues that file under its own header, rows after the
+  checkpoint's step dropped, instead of failing on the new key."""
+  from imexbc_jax import train  # pylint: disable=g-import-not-at-top
+  path = tmp_path / 'eval.csv'
+  path.write_text('step,seed,return_mean\n10,0,1.5\n20,0,2.5\n30,0,9.0\n')
+  log = train._CsvLog(str(path), keep_through_step=20)  # pylint: disable=protected-access
+  log.write([dict(step=30, seed=0, return_mean=3.5, length_mean=300.0)])
+  assert path.read_text().split() == ['step,seed,return_mean', '10,0,1.5',
+                                      '20,0,2.5', '30,0,3.5']

@@ -1,6 +1,7 @@
 """imexbc-train as a user runs it: bad input gives one clear line, exit 2 and
 no output; a tiny run writes the summary, CSVs and the curve."""
 
+import csv
 import json
 
 import h5py
@@ -196,7 +197,11 @@ def test_tiny_run_end_to_end(tmp_path):
   metrics = (workdir / 'metrics.csv').read_text().splitlines()
   assert len(metrics) == 1 + 2 * 2  # header + (2 chunks x 2 seeds)
   assert 'critic_loss' in metrics[0]
-  assert len((workdir / 'eval.csv').read_text().splitlines()) == 1 + 2 * 2
+  with open(workdir / 'eval.csv', newline='') as f:
+    evals = list(csv.DictReader(f))
+  assert len(evals) == 2 * 2
+  # maze2d episodes never end early: each lasts D4RL's 300 steps of umaze.
+  assert [float(r['length_mean']) for r in evals] == [300.0] * 4
   assert 'final return' in result.stdout
   assert 'updates/s per seed' in result.stderr
 

@@ -176,9 +176,15 @@ def test_sweep_runs_a_baseline_in_two_parts(tmp_path):
           '--steps=40', '--eval_every=20', '--eval_episodes=3', '--preset=',
           f'--root={tmp_path / "runs"}', f'--out={tmp_path / "cmp"}',
           '--train_flags=--env=maze2d-umaze --chunk_steps=20 '
-          '--hidden_dims=16,16 --batch_size=32']
+          '--hidden_dims=16,16 --batch_size=32', '--deadline_seconds=3000']
   result = _compare(args, tmp_path)
   assert result.returncode == 0, result.stderr[-3000:]
+  # Each part's training loop gets what is left of the deadline, less the
+  # reserve for its start-up and its last chunk and checkpoint.
+  limits = [int(line.split('--time_limit_seconds=')[1].split()[0])
+            for line in result.stdout.splitlines()
+            if line.startswith('== td3_bc__maze-tiny__seeds')]
+  assert len(limits) == 2 and 2800 < limits[1] <= limits[0] <= 2910, limits
   for first in (0, 1):
     config = json.loads((tmp_path / 'runs' / f'td3_bc__maze-tiny__seeds'
                          f'{first}-{first}' / 'config.json').read_text())
@@ -211,6 +217,25 @@ def test_sweep_runs_a_baseline_in_two_parts(tmp_path):
   np.testing.assert_allclose(policy.run_dataset(loaded).observations,
                              (observations - mean) / std, rtol=1e-4,
                              atol=1e-5)
+
+
+def test_deadline_too_close_starts_nothing(tmp_path):
+  """With less of --deadline_seconds left than a run's start needs, no
+  pair starts (no workdir), and --train_flags may not set the time limit
+  that the deadline sets."""
+  data = tmp_path / 'maze-tiny.hdf5'
+  write_d4rl_file(data, n=200, obs_dim=4, act_dim=2)
+  args = ['--methods=td3_bc', f'--datasets={data}', '--seeds=2',
+          f'--root={tmp_path / "runs"}', f'--out={tmp_path / "cmp"}']
+  result = _compare([*args, '--deadline_seconds=100'], tmp_path)
+  assert 'td3_bc__maze-tiny: not started, too little of --deadline_seconds' \
+      in result.stdout, result.stdout + result.stderr[-2000:]
+  assert not (tmp_path / 'runs' / 'td3_bc__maze-tiny').exists()
+  both = _compare([*args, '--deadline_seconds=500',
+                   '--train_flags=--time_limit_seconds=60'], tmp_path)
+  assert both.returncode != 0
+  assert 'leave it out of --train_flags' in both.stderr
+  assert not (tmp_path / 'runs' / 'td3_bc__maze-tiny').exists()
 
 
 def test_sweep_runs_a_baseline_on_two_devices(tmp_path):

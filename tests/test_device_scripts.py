@@ -1,6 +1,8 @@
-"""experiments/gpu_figure2.sh on the CPU, tiny, with stubs for the GPU tools:
-a run split into parts by seed trains each part (here at once, the MPS
-mode), packs what comes back, and figure2_report.py merges the parts."""
+"""experiments/gpu_figure2.sh and gpu_compare.sh on the CPU, tiny, with stubs
+for the GPU tools: a run split into parts by seed trains each part (here at
+once, the MPS mode), packs what comes back, and figure2_report.py merges the
+parts; a comparison call trains its pairs within its deadline and brings
+back their files and report."""
 
 import os
 import shutil
@@ -8,7 +10,7 @@ import subprocess
 import sys
 import tarfile
 
-from cli_helpers import subprocess_env
+from cli_helpers import subprocess_env, write_d4rl_file
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ('--ensemble_size=2 --topk=1 --hidden_dims=16,16 --batch_size=32 '
@@ -145,3 +147,55 @@ def test_figure2_tag_names_the_runs_and_a_bad_tag_is_one_clear_error(
   root = tmp_path / 'runs' / 'figure2'
   assert not [p for p in root.iterdir() if p.is_dir()]
   assert 'lambda 1' not in (root / 'log.txt').read_text()
+
+
+def test_compare_call_trains_within_its_deadline_and_packs(tmp_path):
+  (tmp_path / 'experiments').mkdir()
+  for name in ('gpu_compare.sh', 'compare.py'):
+    shutil.copy(os.path.join(REPO, 'experiments', name),
+                tmp_path / 'experiments')
+  (tmp_path / 'experiments' / 'device_setup.sh').write_text(
+      f'export PYTHONPATH={REPO} IMEXBC_DATA={tmp_path / "data"}\n')
+  bin_dir = tmp_path / 'bin'
+  bin_dir.mkdir()
+  _stub(bin_dir / 'python3', f'exec {sys.executable} "$@"\n')
+  data = tmp_path / 'maze-tiny.hdf5'
+  write_d4rl_file(data, n=2000, obs_dim=4, act_dim=2)
+  out = tmp_path / 'out'
+  out.mkdir()
+  env = subprocess_env(tmp_path, {
+      'PATH': f'{bin_dir}:{os.environ["PATH"]}', 'OUT': str(out),
+      'COMPARE_SECONDS': '500'})
+  # Flags after the methods override the protocol's, as absl's last wins.
+  tiny = ['--seeds=2', '--steps=40', '--eval_every=20', '--eval_episodes=3',
+          '--preset=', '--train_flags=--env=maze2d-umaze --chunk_steps=20 '
+          '--hidden_dims=16,16 --batch_size=32']
+  proc = subprocess.run(
+      ['bash', 'experiments/gpu_compare.sh', str(data), 'td3_bc,iql', *tiny],
+      cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600,
+      check=False)
+  assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+  # Each pair's loop gets what is left of the call: 500 s less the packing
+  # (25 s) and compare.py's reserve (90 s) and what ran before it.
+  limits = [int(t.split('=')[1]) for t in proc.stdout.split()
+            if t.startswith('--time_limit_seconds=')]
+  assert len(limits) == 2 and 300 < limits[1] <= limits[0] <= 385, limits
+  with tarfile.open(out / 'compare.tar.gz') as tar:
+    packed = set(tar.getnames())
+  for method in ('td3_bc', 'iql'):
+    assert {f'{method}__maze-tiny/{name}' for name in (
+        'eval.csv', 'config.json', 'metrics.csv.gz', 'summary.json')} <= packed
+  table = (out / 'compare.md').read_text()
+  assert '| maze-tiny.hdf5 | td3_bc | 2 | 40 |' in table
+  assert '| maze-tiny.hdf5 | iql | 2 | 40 |' in table
+  log = (out / 'log.txt').read_text()
+  assert 'eval @ 40' in log and 'compare.py exit 0' in log
+
+  # Too short a call starts nothing and says so.
+  short = subprocess.run(
+      ['bash', 'experiments/gpu_compare.sh', str(data), 'cql', *tiny],
+      cwd=tmp_path, env=dict(env, COMPARE_SECONDS='120'),
+      capture_output=True, text=True, timeout=120, check=False)
+  assert short.returncode == 0, short.stderr[-2000:]
+  assert 'cql__maze-tiny: not started' in short.stdout
+  assert not (tmp_path / 'runs' / 'compare' / 'cql__maze-tiny').exists()
