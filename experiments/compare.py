@@ -16,7 +16,9 @@ The report (OUT.md, OUT.csv, OUT.png) has, per pair: the final normalised
 score as mean ± standard deviation across seeds, the standard error within
 seeds (of each seed's evaluation mean over its episodes, averaged over
 seeds), the mean over training, the behaviour policy's score where one
-policy generated the data (``behaviour_score``), and updates/s; the plot has
+policy generated the data (``behaviour_score``), the final evaluation's mean
+episode length (runs from before eval.csv recorded it show none), and
+updates/s; the plot has
 one panel per dataset with every method's across-seed mean curve, ±1 std
 band and the behaviour policy's level as a dashed line. A
 dataset whose task has no expert return yet (the generated locomotion data
@@ -154,17 +156,23 @@ def train_pair(method: str, dataset: str) -> int:
 
 
 def _read_run(run_dir: str):
-  """summary.json, and eval.csv as {step: {seed: (return, normalised)}}."""
+  """summary.json, eval.csv as {step: {seed: (return, normalised)}}, and its
+  mean episode lengths as {step: {seed: length}} (empty for runs from before
+  eval.csv had them)."""
   with open(os.path.join(run_dir, 'summary.json')) as f:
     summary = json.load(f)
   by_step: dict[int, dict[int, tuple[float, float]]] = {}
+  lengths: dict[int, dict[int, float]] = {}
   with open(os.path.join(run_dir, 'eval.csv')) as f:
     for row in csv.DictReader(f):
       value = row['normalized_score']
-      by_step.setdefault(int(row['step']), {})[int(row['seed'])] = (
+      step, seed = int(row['step']), int(row['seed'])
+      by_step.setdefault(step, {})[seed] = (
           float(row['return_mean']),
           float(value) if value not in ('', 'None') else np.nan)
-  return summary, by_step
+      if row.get('length_mean') not in (None, ''):
+        lengths.setdefault(step, {})[seed] = float(row['length_mean'])
+  return summary, by_step, lengths
 
 
 # Per-seed lists of summary.json that the parts of a pair concatenate.
@@ -178,14 +186,17 @@ def load_parts(run_dirs: list[str]):
   score]), seeds in index order; the timing is the mean over the parts'
   programs."""
   loaded = [_read_run(d) for d in run_dirs]
-  summaries = [s for s, _ in loaded]
+  summaries = [s for s, _, _ in loaded]
   firsts = [s.get('first_seed', 0) for s in summaries]
   order = np.argsort(firsts)
   summaries = [summaries[i] for i in order]
   by_step: dict[int, dict[int, float]] = {}
+  lengths: dict[int, dict[int, float]] = {}
   for i in order:
     for step, row in loaded[i][1].items():
       by_step.setdefault(step, {}).update(row)
+    for step, row in loaded[i][2].items():
+      lengths.setdefault(step, {}).update(row)
   # The steps that every part evaluated.
   seeds = sorted(set().union(*(set(row) for row in by_step.values())))
   steps = np.array([s for s in sorted(by_step)
@@ -198,6 +209,13 @@ def load_parts(run_dirs: list[str]):
   for key in _PER_SEED:
     if all(s.get(key) is not None for s in summaries):
       merged[key] = [x for s in summaries for x in s[key]]
+  # The final evaluation's episode length, averaged over seeds, where every
+  # seed recorded one: it tells a policy that stands still to the time limit
+  # from one that moves, which can return about the same.
+  last = lengths.get(int(steps[-1]), {}) if len(steps) else {}
+  merged['final_length_mean'] = (
+      float(np.mean([last[i] for i in seeds])) if set(seeds) <= set(last)
+      else None)
   if 'per_seed_returns' in merged:
     merged['final_return_mean'] = float(np.mean(merged['per_seed_returns']))
   timings = [s.get('timing', {}) for s in summaries]
@@ -264,6 +282,7 @@ def summarize(summary: dict, curves: np.ndarray, normalised: bool) -> dict:
       se_within_seeds=se_within,
       training_mean=float(curves[..., int(normalised)].mean()),
       behaviour_score=behaviour_score(summary) if normalised else None,
+      final_length_mean=summary.get('final_length_mean'),
       final_return_mean=summary['final_return_mean'],
       updates_per_second_per_seed=timing.get('updates_per_second_per_seed'),
       seed_updates_per_second=timing.get('seed_updates_per_second'),
@@ -308,9 +327,9 @@ def report(pairs, out: str) -> list[dict]:
     writer.writerows(rows)
   lines = ['| dataset | method | seeds | steps | score | final (mean ± std '
            'across seeds) | SE within seeds | mean over training | '
-           'behaviour policy | updates/s per seed | seed-updates/s (per '
-           'program) | device |',
-           '|' + ' --- |' * 12]
+           'behaviour policy | episode length (final) | updates/s per seed | '
+           'seed-updates/s (per program) | device |',
+           '|' + ' --- |' * 13]
   for r in rows:
     lines.append(
         f"| {r['dataset']} | {r['method']} | {r['seeds']}"
@@ -319,6 +338,8 @@ def report(pairs, out: str) -> list[dict]:
         f"{_fmt(r['final_mean'])} ± {_fmt(r['final_std'])} | "
         f"{_fmt(r['se_within_seeds'], '.2f')} | {_fmt(r['training_mean'])} | "
         f"{'—' if r['behaviour_score'] is None else _fmt(r['behaviour_score'])}"
+        ' | '
+        f"{'—' if r['final_length_mean'] is None else _fmt(r['final_length_mean'], '.0f')}"  # pylint: disable=line-too-long
         ' | '
         f"{_fmt(r['updates_per_second_per_seed'], ',.0f')} | "
         f"{_fmt(r['seed_updates_per_second'], ',.0f')} | {r['device']} |")

@@ -26,24 +26,28 @@ def _compare(args, cwd, env_extra=None):
 
 def _fake_run(run_dir, scores, steps, return_se, r_min=0.0, r_max=200.0,
               first_seed=0, rate=500.0, returns=None,
-              dataset='maze2d-umaze-mjx-v1'):
+              dataset='maze2d-umaze-mjx-v1', lengths=None):
   """A finished run's eval.csv and summary.json: normalised `scores` (T, S),
-  or with r_max=None (no expert return) raw `returns` (T, S) only."""
+  or with r_max=None (no expert return) raw `returns` (T, S) only; with
+  `lengths` (T, S), the mean episode lengths too (eval.csv since session 35).
+  """
   if returns is None:
     returns = np.zeros_like(scores)
   os.makedirs(run_dir)
   with open(os.path.join(run_dir, 'eval.csv'), 'w', newline='') as f:
-    writer = csv.DictWriter(f, fieldnames=['step', 'seed', 'return_mean',
-                                           'return_se', 'normalized_score',
-                                           'episodes'])
+    writer = csv.DictWriter(f, fieldnames=[
+        'step', 'seed', 'return_mean', 'return_se', 'normalized_score',
+        'episodes', *(['length_mean'] if lengths is not None else [])])
     writer.writeheader()
     for t, step in enumerate(steps):
       for seed in range(scores.shape[1]):
-        writer.writerow(dict(step=step, seed=first_seed + seed,
-                             return_mean=returns[t, seed], return_se=0.0,
-                             normalized_score=('' if r_max is None
-                                               else scores[t, seed]),
-                             episodes=10))
+        row = dict(step=step, seed=first_seed + seed,
+                   return_mean=returns[t, seed], return_se=0.0,
+                   normalized_score=('' if r_max is None else scores[t, seed]),
+                   episodes=10)
+        if lengths is not None:
+          row['length_mean'] = lengths[t, seed]
+        writer.writerow(row)
   summary = dict(dataset=dataset, seeds=scores.shape[1],
                  first_seed=first_seed, steps=int(steps[-1]),
                  per_seed_normalized_scores=(
@@ -63,15 +67,18 @@ def test_report_matches_numpy(tmp_path):
   rng = np.random.default_rng(0)
   steps = np.array([10, 20, 30])
   expected = {}
+  lengths = rng.uniform(20, 300, size=(3, 4))
   for method in ('iql', 'imbc_topk1'):
     scores = rng.normal(50, 10, size=(3, 4))
     se = rng.uniform(1, 3, size=4)
+    # imbc_topk1's eval.csv is of a run from before lengths were recorded.
     _fake_run(str(tmp_path / 'runs' / f'{method}__maze2d-umaze-mjx-v1'),
-              scores, steps, se)
+              scores, steps, se, lengths=lengths if method == 'iql' else None)
     expected[method] = dict(final_mean=scores[-1].mean(),
                             final_std=scores[-1].std(ddof=1),
                             se_within_seeds=se.mean() * 100 / 200.0,
                             training_mean=scores.mean())
+  expected['iql']['final_length_mean'] = lengths[-1].mean()
   out = tmp_path / 'report' / 'cmp'
   result = _compare(['--methods=iql,imbc_topk1',
                      '--datasets=maze2d-umaze-mjx-v1', '--report_only',
@@ -83,8 +90,11 @@ def test_report_matches_numpy(tmp_path):
   for method, values in expected.items():
     for key, value in values.items():
       np.testing.assert_allclose(float(rows[method][key]), value, rtol=1e-9)
+  assert rows['imbc_topk1']['final_length_mean'] == ''
   table = open(str(out) + '.md').read()
   assert table.count('\n') == 4  # header, rule, two rows
+  assert f"| — | {lengths[-1].mean():.0f} | 500 | 2,000 | cpu |" in table
+  assert '| — | — | 500 | 2,000 | cpu |' in table
   assert os.path.getsize(str(out) + '.png') > 1000
 
 
