@@ -294,6 +294,11 @@ def _fmt(x, spec='.1f'):
       format(x, spec))
 
 
+def _fmt_or_dash(x, spec='.1f'):
+  """'—' for a quantity that does not apply to the run (not a failure)."""
+  return '—' if x is None else _fmt(x, spec)
+
+
 def report(pairs, out: str) -> list[dict]:
   loaded = []
   for method, dataset in pairs:
@@ -337,10 +342,8 @@ def report(pairs, out: str) -> list[dict]:
         + f" | {r['steps']:,} | {r['score']} | "
         f"{_fmt(r['final_mean'])} ± {_fmt(r['final_std'])} | "
         f"{_fmt(r['se_within_seeds'], '.2f')} | {_fmt(r['training_mean'])} | "
-        f"{'—' if r['behaviour_score'] is None else _fmt(r['behaviour_score'])}"
-        ' | '
-        f"{'—' if r['final_length_mean'] is None else _fmt(r['final_length_mean'], '.0f')}"  # pylint: disable=line-too-long
-        ' | '
+        f"{_fmt_or_dash(r['behaviour_score'])} | "
+        f"{_fmt_or_dash(r['final_length_mean'], '.0f')} | "
         f"{_fmt(r['updates_per_second_per_seed'], ',.0f')} | "
         f"{_fmt(r['seed_updates_per_second'], ',.0f')} | {r['device']} |")
   if any(r['behaviour_score'] is not None for r in rows):

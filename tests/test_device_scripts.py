@@ -22,16 +22,24 @@ def _stub(path, text):
   path.chmod(0o755)
 
 
-def test_figure2_parts_run_at_once_and_merge(tmp_path):
+def _device_tree(tmp_path, *scripts):
+  """tmp_path as a device checkout: the named experiments/ scripts, a
+  device_setup.sh that puts this repo on the path (the device's installs
+  wheels), and bin/ with python3 as this Python. Returns bin/."""
   (tmp_path / 'experiments').mkdir()
-  shutil.copy(os.path.join(REPO, 'experiments', 'gpu_figure2.sh'),
-              tmp_path / 'experiments')
-  # The device's setup installs wheels; here the repo and this Python serve.
+  for name in scripts:
+    shutil.copy(os.path.join(REPO, 'experiments', name),
+                tmp_path / 'experiments')
   (tmp_path / 'experiments' / 'device_setup.sh').write_text(
       f'export PYTHONPATH={REPO} IMEXBC_DATA={tmp_path / "data"}\n')
   bin_dir = tmp_path / 'bin'
   bin_dir.mkdir()
   _stub(bin_dir / 'python3', f'exec {sys.executable} "$@"\n')
+  return bin_dir
+
+
+def test_figure2_parts_run_at_once_and_merge(tmp_path):
+  bin_dir = _device_tree(tmp_path, 'gpu_figure2.sh')
   _stub(bin_dir / 'nvidia-smi', 'echo stub GPU\n')
   # Records its calls: '-d' starts the daemon, 'quit' on stdin stops it.
   _stub(bin_dir / 'nvidia-cuda-mps-control',
@@ -150,15 +158,7 @@ def test_figure2_tag_names_the_runs_and_a_bad_tag_is_one_clear_error(
 
 
 def test_compare_call_trains_within_its_deadline_and_packs(tmp_path):
-  (tmp_path / 'experiments').mkdir()
-  for name in ('gpu_compare.sh', 'compare.py'):
-    shutil.copy(os.path.join(REPO, 'experiments', name),
-                tmp_path / 'experiments')
-  (tmp_path / 'experiments' / 'device_setup.sh').write_text(
-      f'export PYTHONPATH={REPO} IMEXBC_DATA={tmp_path / "data"}\n')
-  bin_dir = tmp_path / 'bin'
-  bin_dir.mkdir()
-  _stub(bin_dir / 'python3', f'exec {sys.executable} "$@"\n')
+  bin_dir = _device_tree(tmp_path, 'gpu_compare.sh', 'compare.py')
   data = tmp_path / 'maze-tiny.hdf5'
   write_d4rl_file(data, n=2000, obs_dim=4, act_dim=2)
   out = tmp_path / 'out'
