@@ -31,6 +31,8 @@ pair starts with less than START_RESERVE_SECONDS left, and each one started
 gets --time_limit_seconds of what is left less END_RESERVE_SECONDS (its
 start-up before the training loop, its last chunk, evaluation and
 checkpoint), so it checkpoints in time and the same command resumes it.
+A command that paused this way exits with status 3 (as imexbc-train at its
+time limit), after reporting the pairs that have finished.
 
 --parts=P trains each pair as P self-contained programs over consecutive
 seeds (``--first_seed``; ROOT/METHOD__DATASET__seedsA-B), each equal to those
@@ -299,17 +301,22 @@ def _fmt_or_dash(x, spec='.1f'):
   return '—' if x is None else _fmt(x, spec)
 
 
+def unfinished_parts(method: str, dataset: str) -> list[str]:
+  """The names of a pair's part directories that have no summary.json."""
+  return [os.path.basename(d) for d, _, _ in part_dirs(method, dataset)
+          if not os.path.exists(os.path.join(d, 'summary.json'))]
+
+
 def report(pairs, out: str) -> list[dict]:
   loaded = []
   for method, dataset in pairs:
-    run_dirs = [d for d, _, _ in part_dirs(method, dataset)]
-    missing = [os.path.basename(d) for d in run_dirs
-               if not os.path.exists(os.path.join(d, 'summary.json'))]
+    missing = unfinished_parts(method, dataset)
     if missing:
       print(f'!! {run_name(method, dataset)}: no summary.json in '
             f'{", ".join(missing)}, left out')
       continue
-    loaded.append((method, *load_parts(run_dirs)))
+    loaded.append((method, *load_parts(
+        [d for d, _, _ in part_dirs(method, dataset)])))
   # One unit per dataset, so that its rows and curves compare: normalised
   # only if every run of it has an expert return.
   normalised = {}
@@ -395,19 +402,29 @@ def main(argv):
                          f'{_DEADLINE.value:g}')
   pairs = [(m, d) for d in _DATASETS.value for m in _METHODS.value]
   failed = []
+  paused = False
   if not _REPORT_ONLY.value:
     for method, dataset in pairs:
       status = train_pair(method, dataset)
       if status == 3:  # Time limit: the same command continues later.
-        print(f'== {run_name(method, dataset)}: paused at its time limit')
+        print(f'== {run_name(method, dataset)}: paused; run the same command '
+              'again to continue', flush=True)
+        paused = True
         break
       if status:
         failed.append(run_name(method, dataset))
+  # A pause is not an error: exit status 3, as imexbc-train's at its time
+  # limit, tells a batch script to run the command again.
+  if paused and all(unfinished_parts(m, d) for m, d in pairs):
+    print('== no pair has finished yet, so there is no report')
+    sys.exit(3)
   report(pairs, _OUT.value)
   if failed:
     print(f'compare.py: error: runs failed: {", ".join(failed)} (their '
           f'messages are above)', file=sys.stderr)
     sys.exit(1)
+  if paused:
+    sys.exit(3)
 
 
 if __name__ == '__main__':

@@ -7,7 +7,8 @@
 # every 50k, in runs/compare/ (git-ignored, so kept on a warm machine between
 # calls). The call stops within COMPARE_SECONDS (default 560) of wall time:
 # compare.py's --deadline_seconds checkpoints the run in progress in time,
-# and the same command in the next call resumes it and skips finished pairs.
+# and the same command in the next call resumes it and skips finished pairs
+# (log.txt's last line then reads "compare.py exit 3").
 # COMPARE_FINGERPRINTS=1 first prints the fingerprints of the four datasets
 # of the table (the check that the device makes this CPU's data).
 # Back in $OUT: log.txt, compare.tar.gz (every run's summary.json, eval.csv,

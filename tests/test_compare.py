@@ -240,7 +240,11 @@ def test_deadline_too_close_starts_nothing(tmp_path):
   result = _compare([*args, '--deadline_seconds=100'], tmp_path)
   assert 'td3_bc__maze-tiny: not started, too little of --deadline_seconds' \
       in result.stdout, result.stdout + result.stderr[-2000:]
+  # A pause, not a failure: status 3 (run the same command again), no report.
+  assert result.returncode == 3, result.stderr[-2000:]
+  assert 'no pair has finished yet' in result.stdout
   assert not (tmp_path / 'runs' / 'td3_bc__maze-tiny').exists()
+  assert not list(tmp_path.glob('cmp.*'))
   both = _compare([*args, '--deadline_seconds=500',
                    '--train_flags=--time_limit_seconds=60'], tmp_path)
   assert both.returncode != 0

@@ -198,4 +198,5 @@ def test_compare_call_trains_within_its_deadline_and_packs(tmp_path):
       capture_output=True, text=True, timeout=120, check=False)
   assert short.returncode == 0, short.stderr[-2000:]
   assert 'cql__maze-tiny: not started' in short.stdout
+  assert 'compare.py exit 3' in short.stdout
   assert not (tmp_path / 'runs' / 'compare' / 'cql__maze-tiny').exists()
