@@ -15,12 +15,13 @@ again. Every pair gets the same --steps, --seeds, --eval_every and
 The report (OUT.md, OUT.csv, OUT.png) has, per pair: the final normalised
 score as mean ± standard deviation across seeds, the standard error within
 seeds (of each seed's evaluation mean over its episodes, averaged over
-seeds), the mean over training, the behaviour policy's score where one
-policy generated the data (``behaviour_score``), the final evaluation's mean
-episode length (runs from before eval.csv recorded it show none), and
-updates/s; the plot has
-one panel per dataset with every method's across-seed mean curve, ±1 std
-band and the behaviour policy's level as a dashed line. A
+seeds), the mean over training (over the evaluation steps that every row
+of the dataset has, so that a run evaluated more often compares), the
+behaviour policy's score where one policy generated the data
+(``behaviour_score``), the final evaluation's mean episode length (runs from
+before eval.csv recorded it show none), and updates/s; the plot has one
+panel per dataset with every method's across-seed mean curve, ±1 std band
+and the behaviour policy's level as a dashed line. A
 dataset whose task has no expert return yet (the generated locomotion data
 before their behaviour policies ship) is reported in raw episode returns,
 its rows marked "return" in the score column.
@@ -323,11 +324,24 @@ def report(pairs, out: str) -> list[dict]:
   for _, summary, _, _ in loaded:
     normalised[summary['dataset']] = (
         normalised.get(summary['dataset'], True) and normalisable(summary))
+  # The mean over training averages only the evaluation steps that every
+  # row of its dataset has, so that a run evaluated more often (one reused
+  # from another protocol) is averaged over the same points as the rest.
+  shared_steps: dict[str, set[int]] = {}
+  for _, summary, steps, _ in loaded:
+    own = set(steps.tolist())
+    shared_steps[summary['dataset']] = shared_steps.get(
+        summary['dataset'], own) & own
   rows, curves = [], {}
+  dropped = set()
   for method, summary, steps, curve in loaded:
     unit = normalised[summary['dataset']]
+    shared = np.isin(steps, sorted(shared_steps[summary['dataset']]))
+    if not shared.all():
+      dropped.add(summary['dataset'])
     rows.append(dict(method=method, dataset=summary['dataset'],
-                     **summarize(summary, curve, unit)))
+                     **summarize(summary, curve[shared], unit),
+                     training_evaluations=int(shared.sum())))
     curves.setdefault(summary['dataset'], []).append(
         (method, steps, curve[..., int(unit)]))
   if not rows:
@@ -357,6 +371,12 @@ def report(pairs, out: str) -> list[dict]:
     lines.append('\n"behaviour policy": the normalised score of the installed '
                  'policy that generated the data (its recorded return), '
                  'the level a method must beat to improve on the data.')
+  for dataset in sorted(dropped):
+    steps = sorted(shared_steps[dataset])
+    lines.append(f'\n"mean over training" on {dataset}: over the '
+                 f'{len(steps)} evaluations every row has'
+                 + (f' (steps {steps[0]:,} to {steps[-1]:,})' if steps else '')
+                 + '; some rows evaluated more often.')
   if not all(normalised.values()):
     lines.append('\n"return": the task has no expert return to normalise by '
                  '(no behaviour policy shipped yet), so the scores are '

@@ -98,6 +98,46 @@ def test_report_matches_numpy(tmp_path):
   assert os.path.getsize(str(out) + '.png') > 1000
 
 
+def test_mean_over_training_uses_the_steps_every_row_has(tmp_path):
+  """A row evaluated every 25 steps next to one evaluated every 50 (a run
+  reused from another protocol): both means over training average steps 50
+  and 100 only, the table says so, and another dataset is left alone."""
+  rng = np.random.default_rng(5)
+  often, rarely = np.array([25, 50, 75, 100]), np.array([50, 100])
+  dense = rng.normal(50, 10, size=(4, 3))
+  sparse = rng.normal(40, 10, size=(2, 3))
+  se = rng.uniform(1, 3, size=3)
+  root = tmp_path / 'runs'
+  _fake_run(str(root / 'imbc__maze2d-umaze-mjx-v1'), dense, often, se)
+  _fake_run(str(root / 'iql__maze2d-umaze-mjx-v1'), sparse, rarely, se)
+  _fake_run(str(root / 'imbc__maze2d-medium-mjx-v1'), dense, often, se,
+            dataset='maze2d-medium-mjx-v1')
+  out = tmp_path / 'cmp'
+  result = _compare(['--methods=imbc,iql', '--datasets=maze2d-umaze-mjx-v1,'
+                     'maze2d-medium-mjx-v1', '--report_only',
+                     f'--root={root}', f'--out={out}'], tmp_path)
+  assert result.returncode == 0, result.stderr[-2000:]
+  assert 'iql__maze2d-medium-mjx-v1: no summary.json' in result.stdout
+  with open(str(out) + '.csv') as f:
+    rows = {(r['method'], r['dataset']): r for r in csv.DictReader(f)}
+  umaze = rows['imbc', 'maze2d-umaze-mjx-v1']
+  np.testing.assert_allclose(float(umaze['training_mean']),
+                             dense[[1, 3]].mean(), rtol=1e-9)
+  assert umaze['training_evaluations'] == '2'
+  np.testing.assert_allclose(float(umaze['final_mean']), dense[-1].mean())
+  np.testing.assert_allclose(
+      float(rows['iql', 'maze2d-umaze-mjx-v1']['training_mean']),
+      sparse.mean(), rtol=1e-9)
+  medium = rows['imbc', 'maze2d-medium-mjx-v1']
+  np.testing.assert_allclose(float(medium['training_mean']), dense.mean(),
+                             rtol=1e-9)
+  assert medium['training_evaluations'] == '4'
+  table = open(str(out) + '.md').read()
+  assert ('"mean over training" on maze2d-umaze-mjx-v1: over the 2 '
+          'evaluations every row has (steps 50 to 100)') in table
+  assert 'on maze2d-medium-mjx-v1' not in table
+
+
 def test_dataset_without_expert_return_reports_returns(tmp_path):
   """hopper-random before its behaviour policies ship has no R_max: its rows
   give raw returns (not n/a), while a normalisable dataset in the same

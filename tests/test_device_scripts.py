@@ -161,6 +161,8 @@ def test_compare_call_trains_within_its_deadline_and_packs(tmp_path):
   bin_dir = _device_tree(tmp_path, 'gpu_compare.sh', 'compare.py')
   data = tmp_path / 'maze-tiny.hdf5'
   write_d4rl_file(data, n=2000, obs_dim=4, act_dim=2)
+  data2 = tmp_path / 'maze-tiny2.hdf5'
+  write_d4rl_file(data2, n=2000, obs_dim=4, act_dim=2)
   out = tmp_path / 'out'
   out.mkdir()
   env = subprocess_env(tmp_path, {
@@ -170,8 +172,10 @@ def test_compare_call_trains_within_its_deadline_and_packs(tmp_path):
   tiny = ['--seeds=2', '--steps=40', '--eval_every=20', '--eval_episodes=3',
           '--preset=', '--train_flags=--env=maze2d-umaze --chunk_steps=20 '
           '--hidden_dims=16,16 --batch_size=32']
+  # Two datasets, each with its methods, one after the other in one call.
   proc = subprocess.run(
-      ['bash', 'experiments/gpu_compare.sh', str(data), 'td3_bc,iql', *tiny],
+      ['bash', 'experiments/gpu_compare.sh', str(data), 'td3_bc,iql',
+       str(data2), 'iql', *tiny],
       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600,
       check=False)
   assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
@@ -179,24 +183,67 @@ def test_compare_call_trains_within_its_deadline_and_packs(tmp_path):
   # (25 s) and compare.py's reserve (90 s) and what ran before it.
   limits = [int(t.split('=')[1]) for t in proc.stdout.split()
             if t.startswith('--time_limit_seconds=')]
-  assert len(limits) == 2 and 300 < limits[1] <= limits[0] <= 385, limits
+  assert len(limits) == 3, limits
+  assert 300 < limits[2] <= limits[1] <= limits[0] <= 385, limits
   with tarfile.open(out / 'compare.tar.gz') as tar:
     packed = set(tar.getnames())
-  for method in ('td3_bc', 'iql'):
-    assert {f'{method}__maze-tiny/{name}' for name in (
+  for run in ('td3_bc__maze-tiny', 'iql__maze-tiny', 'iql__maze-tiny2'):
+    assert {f'{run}/{name}' for name in (
         'eval.csv', 'config.json', 'metrics.csv.gz', 'summary.json')} <= packed
+  # One report over both datasets, of the pairs that ran.
   table = (out / 'compare.md').read_text()
   assert '| maze-tiny.hdf5 | td3_bc | 2 | 40 |' in table
   assert '| maze-tiny.hdf5 | iql | 2 | 40 |' in table
+  assert '| maze-tiny2.hdf5 | iql | 2 | 40 |' in table
+  assert 'maze-tiny2.hdf5 | td3_bc' not in table
   log = (out / 'log.txt').read_text()
   assert 'eval @ 40' in log and 'compare.py exit 0' in log
 
-  # Too short a call starts nothing and says so.
+  # A fresh machine whose checkout holds a row brought back earlier (and
+  # reached through a link, as a reused run is) copies it, trains only the
+  # rest and reports both.
+  results = tmp_path / 'experiments' / 'results' / 'compare'
+  (results / 'gpu_maze_tiny2').mkdir(parents=True)
+  shutil.move(str(tmp_path / 'runs' / 'compare' / 'iql__maze-tiny2'),
+              str(tmp_path / 'kept_iql'))
+  (results / 'gpu_maze_tiny2' / 'iql__maze-tiny2').symlink_to(
+      tmp_path / 'kept_iql')
+  shutil.rmtree(tmp_path / 'runs')
+  fresh_out = tmp_path / 'fresh_out'
+  fresh_out.mkdir()
+  fresh = subprocess.run(
+      ['bash', 'experiments/gpu_compare.sh', str(data2), 'iql,td3_bc', *tiny],
+      cwd=tmp_path, env=dict(env, OUT=str(fresh_out)), capture_output=True,
+      text=True, timeout=600, check=False)
+  assert fresh.returncode == 0, (fresh.stdout + fresh.stderr)[-3000:]
+  assert '== iql__maze-tiny2: brought back earlier' in fresh.stdout
+  assert '== iql__maze-tiny2: finished earlier' in fresh.stdout
+  assert '--algo=iql' not in fresh.stdout
+  assert '--algo=td3_bc' in fresh.stdout
+  with tarfile.open(fresh_out / 'compare.tar.gz') as tar:
+    assert {n.split('/')[0] for n in tar.getnames()} == {
+        'td3_bc__maze-tiny2'}  # the new run only
+  table = (fresh_out / 'compare.md').read_text()
+  assert '| maze-tiny2.hdf5 | iql | 2 | 40 |' in table
+  assert '| maze-tiny2.hdf5 | td3_bc | 2 | 40 |' in table
+
+  # A stray word after the pairs is a usage error, before anything runs.
+  stray = subprocess.run(
+      ['bash', 'experiments/gpu_compare.sh', str(data), 'td3_bc', 'iql'],
+      cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60,
+      check=False)
+  assert stray.returncode == 2
+  assert stray.stderr.startswith('gpu_compare.sh: error: usage:')
+
+  # Too short a call starts nothing and says so, and a dataset after the
+  # one it stopped at is not tried.
   short = subprocess.run(
-      ['bash', 'experiments/gpu_compare.sh', str(data), 'cql', *tiny],
+      ['bash', 'experiments/gpu_compare.sh', str(data), 'cql', str(data2),
+       'td3_bc', *tiny],
       cwd=tmp_path, env=dict(env, COMPARE_SECONDS='120'),
       capture_output=True, text=True, timeout=120, check=False)
   assert short.returncode == 0, short.stderr[-2000:]
   assert 'cql__maze-tiny: not started' in short.stdout
   assert 'compare.py exit 3' in short.stdout
+  assert 'td3_bc__maze-tiny2' not in short.stdout
   assert not (tmp_path / 'runs' / 'compare' / 'cql__maze-tiny').exists()
