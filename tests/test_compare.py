@@ -339,6 +339,7 @@ def test_ablation_flagfiles_build_their_config(name):
                   imbc_topkN=dict(ensemble_size=10, topk=10),
                   exbc_dice_alpha10=dict(dice_alpha=10.0),
                   imbc_normalized=dict(normalize_observations=True),
+                  imbc_no_q_grad_penalty=dict(q_grad_penalty=0.0),
                   exbc_normalized=dict(normalize_observations=True))[name]
   assert module.NAME == name.split('_')[0]
   for field, value in expected.items():
