@@ -88,10 +88,12 @@ done
  (( ${#packed[@]} == 0 )) || tar czf "$OUT/compare.tar.gz" "${packed[@]}")
 # One report over every DATASET and METHOD named; compare.py leaves out the
 # pairs that have not finished.
-join() { printf '%s\n' "$@" | tr , '\n' | awk '!seen[$0]++' | paste -sd, -; }
-datasets=$(join $(for (( i = 0; i < ${#specs[@]}; i += 2 )); do
+unique_list() {  # words of comma lists in, one comma list of them out
+  printf '%s\n' "$@" | tr , '\n' | awk '!seen[$0]++' | paste -sd, -
+}
+datasets=$(unique_list $(for (( i = 0; i < ${#specs[@]}; i += 2 )); do
   echo "${specs[i]}"; done))
-methods=$(join $(for (( i = 1; i < ${#specs[@]}; i += 2 )); do
+methods=$(unique_list $(for (( i = 1; i < ${#specs[@]}; i += 2 )); do
   echo "${specs[i]}"; done))
 python3 experiments/compare.py --methods="$methods" --datasets="$datasets" \
   "${protocol[@]}" --report_only --out="$OUT/compare" "$@" > /dev/null 2>&1 \
