@@ -40,6 +40,8 @@ seeds (``--first_seed``; ROOT/METHOD__DATASET__seedsA-B), each equal to those
 seeds of the one program up to float rounding, so that a pair longer than one
 10-minute device call finishes part by part; the report merges a pair's
 parts by seed once all are finished and gives the number of programs.
+A pair already finished in another layout (one program, or another split)
+is neither trained again nor left out of the report.
 """
 
 from __future__ import annotations
@@ -130,9 +132,47 @@ def part_dirs(method: str, dataset: str) -> list[tuple[str, int, int]]:
           for first, count in seed_parts(_SEEDS.value, _PARTS.value)]
 
 
+def _has_summary(run_dir: str) -> bool:
+  return os.path.exists(os.path.join(run_dir, 'summary.json'))
+
+
+def finished_dirs(method: str, dataset: str) -> list[str] | None:
+  """The directories of a pair's finished run, None while it has none: the
+  --parts layout's if every part has finished, else one whole program's or
+  another split's whose finished parts cover seeds 0..--seeds-1 exactly once
+  (so that one table holds rows run whole next to rows run in parts)."""
+  own = [d for d, _, _ in part_dirs(method, dataset)]
+  if all(_has_summary(d) for d in own):
+    return own
+  base = os.path.join(_ROOT.value, run_name(method, dataset))
+  if _has_summary(base):
+    return [base]
+  prefix = os.path.basename(base) + '__seeds'
+  ranges = []
+  for name in (os.listdir(_ROOT.value) if os.path.isdir(_ROOT.value) else []):
+    first, _, last = name[len(prefix):].partition('-')
+    if (name.startswith(prefix) and first.isdigit() and last.isdigit()
+        and _has_summary(os.path.join(_ROOT.value, name))):
+      ranges.append((int(first), int(last), os.path.join(_ROOT.value, name)))
+  ranges.sort()
+  covered = 0
+  for first, last, _ in ranges:
+    if first != covered or last < first:
+      return None
+    covered = last + 1
+  if not ranges or covered != _SEEDS.value:
+    return None
+  return [d for _, _, d in ranges]
+
+
 def train_pair(method: str, dataset: str) -> int:
   """Runs one pair's parts to completion, or until one reaches its time
   limit; returns the first nonzero status, else 0."""
+  finished = finished_dirs(method, dataset)
+  if finished is not None:
+    for run_dir in finished:
+      print(f'== {os.path.basename(run_dir)}: finished earlier', flush=True)
+    return 0
   for workdir, first, count in part_dirs(method, dataset):
     name = os.path.basename(workdir)
     if os.path.exists(os.path.join(workdir, 'summary.json')):
@@ -311,13 +351,12 @@ def unfinished_parts(method: str, dataset: str) -> list[str]:
 def report(pairs, out: str) -> list[dict]:
   loaded = []
   for method, dataset in pairs:
-    missing = unfinished_parts(method, dataset)
-    if missing:
+    finished = finished_dirs(method, dataset)
+    if finished is None:
       print(f'!! {run_name(method, dataset)}: no summary.json in '
-            f'{", ".join(missing)}, left out')
+            f'{", ".join(unfinished_parts(method, dataset))}, left out')
       continue
-    loaded.append((method, *load_parts(
-        [d for d, _, _ in part_dirs(method, dataset)])))
+    loaded.append((method, *load_parts(finished)))
   # One unit per dataset, so that its rows and curves compare: normalised
   # only if every run of it has an expert return.
   normalised = {}
@@ -435,7 +474,7 @@ def main(argv):
         failed.append(run_name(method, dataset))
   # A pause is not an error: exit status 3, as imexbc-train's at its time
   # limit, tells a batch script to run the command again.
-  if paused and all(unfinished_parts(m, d) for m, d in pairs):
+  if paused and all(finished_dirs(m, d) is None for m, d in pairs):
     print('== no pair has finished yet, so there is no report')
     sys.exit(3)
   report(pairs, _OUT.value)

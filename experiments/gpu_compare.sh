@@ -16,9 +16,12 @@
 # run is in the checkout at $COMPARE_RESULTS/gpu_TASK_QUALITY/ (default
 # experiments/results/compare; e.g. gpu_hopper_medium/iql__hopper-medium-
 # mjx-v0/summary.json) is copied into runs/compare and not trained again, so
-# the same command serves every session until the table is done. Another
-# table (e.g. --train_flags=--normalize_observations) keeps apart with
-# COMPARE_ROOT (instead of runs/compare) and COMPARE_RESULTS.
+# the same command serves every session until the table is done. With
+# --parts=2 each pair runs as two 5-seed programs, each of which fits one
+# call (a long row then survives the machine's loss between calls); the
+# parts brought back count too, and a row finished in either layout is not
+# trained again. Another table (e.g. --train_flags=--normalize_observations)
+# keeps apart with COMPARE_ROOT (instead of runs/compare) and COMPARE_RESULTS.
 # COMPARE_FINGERPRINTS=1 first prints the fingerprints of the four datasets
 # of the table (the check that the device makes this CPU's data).
 # Back in $OUT: log.txt, compare.tar.gz (every run's summary.json, eval.csv,
@@ -51,14 +54,16 @@ for (( i = 0; i < ${#specs[@]}; i += 2 )); do
   name=${specs[i]##*/}; name=${name%.hdf5}
   slug=${name%-mjx-v*}; slug=${slug//-/_}
   for method in ${specs[i+1]//,/ }; do
-    run=${method}__$name
-    if [[ -f "$results/gpu_$slug/$run/summary.json" && ! -e "$root/$run" ]]
-    then
-      cp -rL "$results/gpu_$slug/$run" "$root/$run"
+    # The whole program's run, and the parts of one run with --parts.
+    for kept in "$results/gpu_$slug/${method}__$name" \
+                "$results/gpu_$slug/${method}__${name}__seeds"*; do
+      run=${kept##*/}
+      [[ -f "$kept/summary.json" && ! -e "$root/$run" ]] || continue
+      cp -rL "$kept" "$root/$run"
       touch "$root/$run/.brought_back"  # not packed again
       echo "== $run: brought back earlier, from $results/gpu_$slug" \
         | tee -a "$log"
-    fi
+    done
   done
 done
 budget=${COMPARE_SECONDS:-560}

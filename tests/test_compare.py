@@ -218,6 +218,56 @@ def test_parts_of_a_pair_report_as_one_run(tmp_path):
   assert 'iql__maze2d-umaze-mjx-v1__seeds2-4, left out' in result.stdout
 
 
+def test_a_table_holds_rows_run_whole_and_in_parts(tmp_path):
+  """One report, under --parts=1 or --parts=2, of a row run as one program
+  next to one run in parts; a split that skips or repeats a seed is no row,
+  and neither layout's finished row is trained again."""
+  rng = np.random.default_rng(8)
+  steps = np.array([10, 20])
+  whole, split = rng.normal(50, 10, size=(2, 4)), rng.normal(30, 5, (2, 4))
+  se = rng.uniform(1, 3, size=4)
+  root = tmp_path / 'runs'
+  _fake_run(str(root / 'imbc__maze2d-umaze-mjx-v1'), whole, steps, se)
+  _fake_run(str(root / 'iql__maze2d-umaze-mjx-v1__seeds0-1'), split[:, :2],
+            steps, se[:2])
+  _fake_run(str(root / 'iql__maze2d-umaze-mjx-v1__seeds2-3'), split[:, 2:],
+            steps, se[2:], first_seed=2)
+  # Another method's parts, with seed 2 missing and seed 1 twice.
+  _fake_run(str(root / 'td3_bc__maze2d-umaze-mjx-v1__seeds0-1'),
+            split[:, :2], steps, se[:2])
+  _fake_run(str(root / 'td3_bc__maze2d-umaze-mjx-v1__seeds1-1'),
+            split[:, 1:2], steps, se[1:2], first_seed=1)
+  _fake_run(str(root / 'td3_bc__maze2d-umaze-mjx-v1__seeds3-3'),
+            split[:, 3:], steps, se[3:], first_seed=3)
+  args = ['--seeds=4', f'--root={root}']
+  for parts in ('1', '2'):
+    out = tmp_path / f'cmp{parts}'
+    # Not --report_only: both pairs have finished, so neither trains (one
+    # that did would fail at once: the file the runs are named by is absent).
+    trained = _compare(['--methods=imbc,iql', f'--parts={parts}', *args,
+                        f'--datasets={tmp_path}/maze2d-umaze-mjx-v1.hdf5',
+                        f'--out={out}'], tmp_path)
+    assert trained.returncode == 0, trained.stderr[-2000:]
+    assert '--algo=' not in trained.stdout
+    assert '== imbc__maze2d-umaze-mjx-v1: finished earlier' in trained.stdout
+    assert ('== iql__maze2d-umaze-mjx-v1__seeds2-3: finished earlier'
+            in trained.stdout)
+    result = _compare(['--methods=imbc,iql,td3_bc', f'--parts={parts}',
+                       '--datasets=maze2d-umaze-mjx-v1', '--report_only',
+                       *args, f'--out={out}'], tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert 'td3_bc__maze2d-umaze-mjx-v1' in result.stdout  # left out
+    with open(str(out) + '.csv') as f:
+      rows = {r['method']: r for r in csv.DictReader(f)}
+    assert set(rows) == {'imbc', 'iql'}
+    assert (rows['imbc']['seeds'], rows['imbc']['programs']) == ('4', '1')
+    assert (rows['iql']['seeds'], rows['iql']['programs']) == ('4', '2')
+    np.testing.assert_allclose(float(rows['imbc']['final_mean']),
+                               whole[-1].mean())
+    np.testing.assert_allclose(float(rows['iql']['final_std']),
+                               split[-1].std(ddof=1))
+
+
 def test_sweep_runs_a_baseline_in_two_parts(tmp_path):
   """--parts=2 trains seeds 0 and 1 as two imexbc-train programs."""
   data = tmp_path / 'maze-tiny.hdf5'

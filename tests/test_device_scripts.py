@@ -201,7 +201,8 @@ def test_compare_call_trains_within_its_deadline_and_packs(tmp_path):
 
   # A fresh machine whose checkout holds a row brought back earlier (and
   # reached through a link, as a reused run is) copies it, trains only the
-  # rest and reports both.
+  # rest, here in two 5-seed-style parts, and reports both: a row run whole
+  # is finished in the --parts=2 layout too.
   results = tmp_path / 'experiments' / 'results' / 'compare'
   (results / 'gpu_maze_tiny2').mkdir(parents=True)
   shutil.move(str(tmp_path / 'runs' / 'compare' / 'iql__maze-tiny2'),
@@ -212,20 +213,44 @@ def test_compare_call_trains_within_its_deadline_and_packs(tmp_path):
   fresh_out = tmp_path / 'fresh_out'
   fresh_out.mkdir()
   fresh = subprocess.run(
-      ['bash', 'experiments/gpu_compare.sh', str(data2), 'iql,td3_bc', *tiny],
+      ['bash', 'experiments/gpu_compare.sh', str(data2), 'iql,td3_bc', *tiny,
+       '--parts=2'],
       cwd=tmp_path, env=dict(env, OUT=str(fresh_out)), capture_output=True,
       text=True, timeout=600, check=False)
   assert fresh.returncode == 0, (fresh.stdout + fresh.stderr)[-3000:]
   assert '== iql__maze-tiny2: brought back earlier' in fresh.stdout
   assert '== iql__maze-tiny2: finished earlier' in fresh.stdout
   assert '--algo=iql' not in fresh.stdout
-  assert '--algo=td3_bc' in fresh.stdout
+  assert fresh.stdout.count('--algo=td3_bc') == 2
+  parts = {'td3_bc__maze-tiny2__seeds0-0', 'td3_bc__maze-tiny2__seeds1-1'}
   with tarfile.open(fresh_out / 'compare.tar.gz') as tar:
-    assert {n.split('/')[0] for n in tar.getnames()} == {
-        'td3_bc__maze-tiny2'}  # the new run only
+    assert {n.split('/')[0] for n in tar.getnames()} == parts  # new runs only
   table = (fresh_out / 'compare.md').read_text()
   assert '| maze-tiny2.hdf5 | iql | 2 | 40 |' in table
-  assert '| maze-tiny2.hdf5 | td3_bc | 2 | 40 |' in table
+  assert '| maze-tiny2.hdf5 | td3_bc | 2 (in 2 programs) | 40 |' in table
+
+  # The next fresh machine holds one part brought back: it trains the other.
+  shutil.move(str(tmp_path / 'runs' / 'compare' /
+                  'td3_bc__maze-tiny2__seeds0-0'),
+              str(results / 'gpu_maze_tiny2'))
+  shutil.rmtree(tmp_path / 'runs')
+  part_out = tmp_path / 'part_out'
+  part_out.mkdir()
+  part = subprocess.run(
+      ['bash', 'experiments/gpu_compare.sh', str(data2), 'iql,td3_bc', *tiny,
+       '--parts=2'],
+      cwd=tmp_path, env=dict(env, OUT=str(part_out)), capture_output=True,
+      text=True, timeout=600, check=False)
+  assert part.returncode == 0, (part.stdout + part.stderr)[-3000:]
+  assert ('== td3_bc__maze-tiny2__seeds0-0: brought back earlier'
+          in part.stdout)
+  assert part.stdout.count('--algo=') == 1
+  assert '--first_seed=1' in part.stdout
+  with tarfile.open(part_out / 'compare.tar.gz') as tar:
+    assert {n.split('/')[0] for n in tar.getnames()} == {
+        'td3_bc__maze-tiny2__seeds1-1'}
+  assert ('| maze-tiny2.hdf5 | td3_bc | 2 (in 2 programs) | 40 |'
+          in (part_out / 'compare.md').read_text())
 
   # A stray word after the pairs is a usage error, before anything runs.
   stray = subprocess.run(
