@@ -175,7 +175,7 @@ def train_pair(method: str, dataset: str) -> int:
     return 0
   for workdir, first, count in part_dirs(method, dataset):
     name = os.path.basename(workdir)
-    if os.path.exists(os.path.join(workdir, 'summary.json')):
+    if _has_summary(workdir):
       print(f'== {name}: finished earlier', flush=True)
       continue
     limit = time_limit_flags()
@@ -345,7 +345,7 @@ def _fmt_or_dash(x, spec='.1f'):
 def unfinished_parts(method: str, dataset: str) -> list[str]:
   """The names of a pair's part directories that have no summary.json."""
   return [os.path.basename(d) for d, _, _ in part_dirs(method, dataset)
-          if not os.path.exists(os.path.join(d, 'summary.json'))]
+          if not _has_summary(d)]
 
 
 def report(pairs, out: str) -> list[dict]:

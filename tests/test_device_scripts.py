@@ -209,15 +209,21 @@ def test_compare_call_trains_within_its_deadline_and_packs(tmp_path):
               str(tmp_path / 'kept_iql'))
   (results / 'gpu_maze_tiny2' / 'iql__maze-tiny2').symlink_to(
       tmp_path / 'kept_iql')
-  shutil.rmtree(tmp_path / 'runs')
-  fresh_out = tmp_path / 'fresh_out'
-  fresh_out.mkdir()
-  fresh = subprocess.run(
-      ['bash', 'experiments/gpu_compare.sh', str(data2), 'iql,td3_bc', *tiny,
-       '--parts=2'],
-      cwd=tmp_path, env=dict(env, OUT=str(fresh_out)), capture_output=True,
-      text=True, timeout=600, check=False)
-  assert fresh.returncode == 0, (fresh.stdout + fresh.stderr)[-3000:]
+
+  def call_on_a_fresh_machine(out_name):
+    """One call on a machine that holds only the checkout (no runs/)."""
+    shutil.rmtree(tmp_path / 'runs')
+    call_out = tmp_path / out_name
+    call_out.mkdir()
+    call = subprocess.run(
+        ['bash', 'experiments/gpu_compare.sh', str(data2), 'iql,td3_bc',
+         *tiny, '--parts=2'],
+        cwd=tmp_path, env=dict(env, OUT=str(call_out)), capture_output=True,
+        text=True, timeout=600, check=False)
+    assert call.returncode == 0, (call.stdout + call.stderr)[-3000:]
+    return call, call_out
+
+  fresh, fresh_out = call_on_a_fresh_machine('fresh_out')
   assert '== iql__maze-tiny2: brought back earlier' in fresh.stdout
   assert '== iql__maze-tiny2: finished earlier' in fresh.stdout
   assert '--algo=iql' not in fresh.stdout
@@ -233,15 +239,7 @@ def test_compare_call_trains_within_its_deadline_and_packs(tmp_path):
   shutil.move(str(tmp_path / 'runs' / 'compare' /
                   'td3_bc__maze-tiny2__seeds0-0'),
               str(results / 'gpu_maze_tiny2'))
-  shutil.rmtree(tmp_path / 'runs')
-  part_out = tmp_path / 'part_out'
-  part_out.mkdir()
-  part = subprocess.run(
-      ['bash', 'experiments/gpu_compare.sh', str(data2), 'iql,td3_bc', *tiny,
-       '--parts=2'],
-      cwd=tmp_path, env=dict(env, OUT=str(part_out)), capture_output=True,
-      text=True, timeout=600, check=False)
-  assert part.returncode == 0, (part.stdout + part.stderr)[-3000:]
+  part, part_out = call_on_a_fresh_machine('part_out')
   assert ('== td3_bc__maze-tiny2__seeds0-0: brought back earlier'
           in part.stdout)
   assert part.stdout.count('--algo=') == 1
