@@ -201,7 +201,7 @@ def test_compare_call_trains_within_its_deadline_and_packs(tmp_path):
 
   # A fresh machine whose checkout holds a row brought back earlier (and
   # reached through a link, as a reused run is) copies it, trains only the
-  # rest, here in two 5-seed-style parts, and reports both: a row run whole
+  # rest, here as two parts of one seed each, and reports both: a row run whole
   # is finished in the --parts=2 layout too.
   results = tmp_path / 'experiments' / 'results' / 'compare'
   (results / 'gpu_maze_tiny2').mkdir(parents=True)
