@@ -24,7 +24,9 @@ panel per dataset with every method's across-seed mean curve, ±1 std band
 and the behaviour policy's level as a dashed line. A
 dataset whose task has no expert return yet (the generated locomotion data
 before their behaviour policies ship) is reported in raw episode returns,
-its rows marked "return" in the score column.
+its rows marked "return" in the score column. Each row's data fingerprint
+(config.json's) is in the CSV, and under the table a line names the
+datasets whose rows (or one row's parts) trained on different data.
 --report_only skips training and reports what ROOT holds.
 
 --deadline_seconds=D bounds one invocation (a 10-minute device call): no
@@ -218,6 +220,16 @@ def _read_run(run_dir: str):
   return summary, by_step, lengths
 
 
+def _dataset_fingerprint(run_dir: str) -> str | None:
+  """The fingerprint of the data the run trained on (config.json's run
+  identity), or None for a run directory without one."""
+  try:
+    with open(os.path.join(run_dir, 'config.json')) as f:
+      return json.load(f).get('identity', {}).get('dataset_fingerprint')
+  except (OSError, ValueError, AttributeError):
+    return None
+
+
 # Per-seed lists of summary.json that the parts of a pair concatenate.
 _PER_SEED = ('per_seed_normalized_scores', 'per_seed_return_se',
              'per_seed_returns')
@@ -249,6 +261,10 @@ def load_parts(run_dirs: list[str]):
   merged = dict(summaries[0], seeds=sum(s['seeds'] for s in summaries),
                 first_seed=summaries[0].get('first_seed', 0),
                 programs=len(summaries))
+  # Every part's data, so that a table can tell rows (or parts of one row)
+  # trained on different bytes under one dataset name.
+  merged['dataset_fingerprints'] = sorted(
+      {f for f in map(_dataset_fingerprint, run_dirs) if f is not None})
   for key in _PER_SEED:
     if all(s.get(key) is not None for s in summaries):
       merged[key] = [x for s in summaries for x in s[key]]
@@ -329,7 +345,31 @@ def summarize(summary: dict, curves: np.ndarray, normalised: bool) -> dict:
       final_return_mean=summary['final_return_mean'],
       updates_per_second_per_seed=timing.get('updates_per_second_per_seed'),
       seed_updates_per_second=timing.get('seed_updates_per_second'),
-      device=timing.get('device'))
+      device=timing.get('device'),
+      dataset_fingerprint='+'.join(summary.get('dataset_fingerprints', [])))
+
+
+def data_mismatches(rows: list[dict]) -> list[str]:
+  """One line per dataset whose rows did not all train on the same data (by
+  config.json's dataset_fingerprint; rows without one are not counted),
+  naming which methods trained on which."""
+  lines = []
+  for dataset in sorted({r['dataset'] for r in rows}):
+    by_data: dict[str, list[str]] = {}
+    for r in rows:
+      if r['dataset'] != dataset:
+        continue
+      for fingerprint in filter(None, r['dataset_fingerprint'].split('+')):
+        by_data.setdefault(fingerprint, []).append(r['method'])
+    if len(by_data) > 1:
+      groups = sorted(by_data.items(), key=lambda kv: (-len(kv[1]), kv[0]))
+      lines.append(
+          f'!! {dataset}: the rows did not all train on the same data: '
+          + '; '.join(f'{", ".join(methods)} on {fingerprint[:8]}...'
+                      for fingerprint, methods in groups)
+          + '. Rows on other data compare only as far as those data are '
+          'equivalent; retrain them on this data to compare them exactly.')
+  return lines
 
 
 def _fmt(x, spec='.1f'):
@@ -416,6 +456,8 @@ def report(pairs, out: str) -> list[dict]:
                  f'{len(steps)} evaluations every row has'
                  + (f' (steps {steps[0]:,} to {steps[-1]:,})' if steps else '')
                  + '; some rows evaluated more often.')
+  for line in data_mismatches(rows):
+    lines.append('\n' + line)
   if not all(normalised.values()):
     lines.append('\n"return": the task has no expert return to normalise by '
                  '(no behaviour policy shipped yet), so the scores are '

@@ -26,10 +26,12 @@ def _compare(args, cwd, env_extra=None):
 
 def _fake_run(run_dir, scores, steps, return_se, r_min=0.0, r_max=200.0,
               first_seed=0, rate=500.0, returns=None,
-              dataset='maze2d-umaze-mjx-v1', lengths=None):
+              dataset='maze2d-umaze-mjx-v1', lengths=None,
+              fingerprint=None):
   """A finished run's eval.csv and summary.json: normalised `scores` (T, S),
   or with r_max=None (no expert return) raw `returns` (T, S) only; with
-  `lengths` (T, S), the mean episode lengths too (eval.csv since session 35).
+  `lengths` (T, S), the mean episode lengths too (eval.csv since session 35);
+  with `fingerprint`, a config.json that records the data it trained on.
   """
   if returns is None:
     returns = np.zeros_like(scores)
@@ -61,6 +63,9 @@ def _fake_run(run_dir, scores, steps, return_se, r_min=0.0, r_max=200.0,
                              device='cpu'))
   with open(os.path.join(run_dir, 'summary.json'), 'w') as f:
     json.dump(summary, f)
+  if fingerprint is not None:
+    with open(os.path.join(run_dir, 'config.json'), 'w') as f:
+      json.dump(dict(identity=dict(dataset_fingerprint=fingerprint)), f)
 
 
 def test_report_matches_numpy(tmp_path):
@@ -173,6 +178,55 @@ def test_dataset_without_expert_return_reports_returns(tmp_path):
   table = open(str(out) + '.md').read()
   assert 'n/a' not in table
   assert 'no expert return to normalise by' in table
+
+
+def test_rows_trained_on_other_data_are_named(tmp_path):
+  """A row whose config.json records other data than the rest of its
+  dataset's (session 34's halfcheetah ImBC run, made by generator 1), and a
+  row whose two parts trained on different data, are named under the table;
+  a dataset whose rows agree, or record no fingerprint, gets no line."""
+  rng = np.random.default_rng(11)
+  steps = np.array([10, 20])
+  se = rng.uniform(1, 3, size=2)
+  root = tmp_path / 'runs'
+  new, old = 'cfe070d1' + '0' * 56, 'a40230b4' + '1' * 56
+  for method, fingerprint in (('td3_bc', new), ('iql', new), ('imbc', old)):
+    _fake_run(str(root / f'{method}__maze2d-umaze-mjx-v1'),
+              rng.normal(50, 10, (2, 2)), steps, se, fingerprint=fingerprint)
+  # On another dataset: one row whose parts disagree, one without a
+  # config.json (a run from before fingerprints, which is not counted).
+  medium = 'maze2d-medium-mjx-v1'
+  _fake_run(str(root / f'iql__{medium}__seeds0-0'), rng.normal(50, 10, (2, 1)),
+            steps, se[:1], dataset=medium, fingerprint=new)
+  _fake_run(str(root / f'iql__{medium}__seeds1-1'), rng.normal(50, 10, (2, 1)),
+            steps, se[1:], first_seed=1, dataset=medium, fingerprint=old)
+  _fake_run(str(root / f'td3_bc__{medium}'), rng.normal(50, 10, (2, 2)),
+            steps, se, dataset=medium)
+  # A third dataset whose rows agree.
+  large = 'maze2d-large-mjx-v1'
+  for method in ('td3_bc', 'iql'):
+    _fake_run(str(root / f'{method}__{large}'), rng.normal(50, 10, (2, 2)),
+              steps, se, dataset=large, fingerprint=new)
+  out = tmp_path / 'cmp'
+  result = _compare(['--methods=td3_bc,iql,imbc', '--seeds=2',
+                     f'--datasets=maze2d-umaze-mjx-v1,{medium},{large}',
+                     '--report_only', f'--root={root}', f'--out={out}'],
+                    tmp_path)
+  assert result.returncode == 0, result.stderr[-2000:]
+  table = open(str(out) + '.md').read()
+  assert ('!! maze2d-umaze-mjx-v1: the rows did not all train on the same '
+          'data: td3_bc, iql on cfe070d1...; imbc on a40230b4...') in table
+  assert (f'!! {medium}: the rows did not all train on the same data: '
+          'iql on a40230b4...; iql on cfe070d1...') in table
+  assert f'!! {large}' not in table
+  assert table.count('!! ') == 2
+  assert '!! maze2d-umaze-mjx-v1' in result.stdout
+  with open(str(out) + '.csv') as f:
+    rows = {(r['method'], r['dataset']): r for r in csv.DictReader(f)}
+  assert rows['imbc', 'maze2d-umaze-mjx-v1']['dataset_fingerprint'] == old
+  assert rows['iql', medium]['dataset_fingerprint'] == '+'.join(
+      sorted([new, old]))
+  assert rows['td3_bc', medium]['dataset_fingerprint'] == ''
 
 
 def test_parts_of_a_pair_report_as_one_run(tmp_path):
@@ -292,12 +346,17 @@ def test_sweep_runs_a_baseline_in_two_parts(tmp_path):
   with open(tmp_path / 'cmp.csv') as f:
     (row,) = list(csv.DictReader(f))
   assert (row['seeds'], row['programs']) == ('2', '2')
+  # Both parts trained on this file: one fingerprint, the one the CLI records.
+  from imexbc_jax import checkpoint  # pylint: disable=g-import-not-at-top
+  from imexbc_jax.data import registry  # pylint: disable=g-import-not-at-top
+  assert row['dataset_fingerprint'] == config['identity']['dataset_fingerprint']
+  assert row['dataset_fingerprint'] == checkpoint.dataset_fingerprint(
+      registry.load(registry.resolve(str(data), 'maze2d-umaze')))
   # TD3+BC's state normalisation: the statistics of the observations trained
   # on are in config.json, and the reloaded policy applies them.
   import jax  # pylint: disable=g-import-not-at-top
   from imexbc_jax import networks  # pylint: disable=g-import-not-at-top
   from imexbc_jax import policy  # pylint: disable=g-import-not-at-top
-  from imexbc_jax.data import registry  # pylint: disable=g-import-not-at-top
   run_dir = str(tmp_path / 'runs' / 'td3_bc__maze-tiny__seeds1-1')
   loaded = policy.load_run(run_dir)
   observations = np.asarray(registry.load(registry.resolve(
