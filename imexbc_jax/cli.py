@@ -410,7 +410,8 @@ def _prepare_workdir(run, identity: dict) -> bool:
   if isinstance(previous.get('run'), dict):
     previous['run'].setdefault('first_seed', 0)
   if isinstance(previous.get('algo_config'), dict):
-    common.fill_pre_normalization_fields(previous['algo_config'])
+    common.fill_fields_of_older_versions(previous.get('algo'),
+                                         previous['algo_config'])
   # The train-state layout first: when it differs, no other setting can make
   # the checkpoints restorable.
   if previous.get('state_format') != identity['state_format']:

@@ -79,8 +79,8 @@ def load_run(workdir: str, step: Optional[int] = None) -> LoadedRun:
       raise RunError(f'{workdir} has no checkpoint at step {step}; it has '
                      f'{", ".join(map(str, sorted(steps)))}')
     module = algos.get(identity['algo'])
-    algo_config = _algo_config(module, common.fill_pre_normalization_fields(
-        dict(identity['algo_config'])))
+    algo_config = _algo_config(module, common.fill_fields_of_older_versions(
+        identity['algo'], dict(identity['algo_config'])))
     obs_dim, act_dim = config['obs_dim'], config['act_dim']
     try:
       algorithm = module.make(algo_config, obs_dim, act_dim)

@@ -421,3 +421,44 @@ def test_log_of_an_older_run_keeps_its_columns(tmp_path):
   log.write([dict(step=30, seed=0, return_mean=3.5, length_mean=300.0)])
   assert path.read_text().split() == ['step,seed,return_mean', '10,0,1.5',
                                       '20,0,2.5', '30,0,3.5']
+
+
+def test_an_iql_run_from_before_reward_scaling_loads_on_unscaled_rewards(
+    tmp_path, data_file):
+  """IQL workdirs written before --reward_scaling (no such field) trained on
+  the dataset's own rewards: they load and resume as such, and a run that
+  scaled its rewards is another run."""
+  import json  # pylint: disable=g-import-not-at-top
+  import shutil  # pylint: disable=g-import-not-at-top
+  from imexbc_jax import policy  # pylint: disable=g-import-not-at-top
+  from imexbc_jax.data import registry  # pylint: disable=g-import-not-at-top
+  args = [f'--dataset={data_file}', '--env=maze2d-umaze', '--algo=iql',
+          '--seeds=1', '--steps=20', '--chunk_steps=10', '--eval_every=20',
+          '--eval_episodes=3', '--hidden_dims=16,16', '--batch_size=32',
+          '--checkpoint_every=20']
+  scaled_dir = tmp_path / 'scaled'
+  result = _run([*args, f'--workdir={scaled_dir}'], tmp_path)
+  assert result.returncode == 0, result.stderr[-3000:]
+  old_dir = tmp_path / 'old'
+  shutil.copytree(scaled_dir, old_dir)
+  config = json.loads((old_dir / 'config.json').read_text())
+  assert config['identity']['algo_config'].pop('reward_scaling') == (
+      'return_range')
+  (old_dir / 'config.json').write_text(json.dumps(config))
+
+  old, scaled = policy.load_run(str(old_dir)), policy.load_run(str(scaled_dir))
+  raw = np.asarray(registry.load(registry.resolve(
+      str(data_file), old.config['task'])).rewards)
+  assert old.algorithm.config.reward_scaling == 'none'
+  assert scaled.algorithm.config.reward_scaling == 'return_range'
+  np.testing.assert_array_equal(np.asarray(policy.run_dataset(old).rewards),
+                                raw)
+  assert not np.allclose(np.asarray(policy.run_dataset(scaled).rewards), raw)
+
+  done = _run([*args, f'--workdir={old_dir}', '--reward_scaling=none'],
+              tmp_path)
+  assert done.returncode == 2 and 'finished at step 20' in done.stderr
+  other = _run([*args, f'--workdir={old_dir}'], tmp_path)
+  assert other.returncode == 2
+  assert ('algo_config.reward_scaling was none there and is return_range '
+          'now') in _error_line(other)

@@ -83,13 +83,17 @@ def config_for_dataset(config, dataset: Dataset):
                             + OBSERVATION_STD_EPS))
 
 
-def fill_pre_normalization_fields(algo_config: dict) -> dict:
-  """A stored config (config.json's algo_config) of a version before
-  ``normalize_observations`` existed: those runs, TD3+BC's included, trained
-  on raw observations. Fills the fields in place and returns the dict."""
+def fill_fields_of_older_versions(algo: str, algo_config: dict) -> dict:
+  """A stored config (config.json's algo_config) with the fields added since
+  its version set as that version trained: runs from before
+  ``normalize_observations`` (session 27), TD3+BC's included, trained on raw
+  observations, and IQL runs from before ``reward_scaling`` (session 26) on
+  unscaled rewards. Fills the fields in place and returns the dict."""
   algo_config.setdefault('normalize_observations', False)
   algo_config.setdefault('observation_mean', None)
   algo_config.setdefault('observation_std', None)
+  if algo == 'iql':
+    algo_config.setdefault('reward_scaling', 'none')
   return algo_config
 
 
