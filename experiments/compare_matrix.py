@@ -10,8 +10,9 @@ joins their CSVs into one matrix: a row per method, a column per dataset.
 
 OUT.md has three tables: the final score (mean ± std across seeds, the best
 mean of each column in bold, the behaviour policy's score below), the mean
-over training, and updates/s per seed with the card. A pair that no report
-holds reads "not run". The budget must be one budget: a line under the
+over training, and updates/s per seed with the card (and the program size
+where a row ran in parts, since a smaller program runs each seed faster). A
+pair that no report holds reads "not run". The budget must be one budget: a line under the
 tables names every row whose seeds or steps differ from the most common
 ones, and every dataset whose rows trained on different data (the CSV's
 dataset_fingerprint). OUT.csv is the long form, one line per pair present.
@@ -75,6 +76,8 @@ def read_reports(paths: list[str]) -> tuple[list[dict], list[str]]:
           row['behaviour_score'] = (float(row['behaviour_score'])
                                     if row['behaviour_score'] else None)
           row['seeds'], row['steps'] = int(row['seeds']), int(row['steps'])
+          # Reports written before compare.py ran rows in parts lack it.
+          row['programs'] = int(row.get('programs') or 1)
         except ValueError as e:
           raise MatrixError(f'{path}:{line}: {e}; make the report again '
                             'with compare.py --report_only') from None
@@ -90,6 +93,17 @@ def card(device: str) -> str:
     if word[:1] in 'ABHLV' and word[1:].isdigit():
       return word
   return device
+
+
+def rate_cell(row: dict) -> str:
+  """Updates/s per seed and the card; a row run in parts says how many
+  seeds each program held, because per-seed rates grow as programs shrink."""
+  where = card(row['device'])
+  programs = row['programs']
+  if programs > 1:
+    where += (f", {row['seeds'] // programs}-seed programs"
+              if row['seeds'] % programs == 0 else f', {programs} programs')
+  return f"{row['updates_per_second_per_seed']:,.0f} ({where})"
 
 
 def budget_notes(rows: list[dict]) -> list[str]:
@@ -150,9 +164,7 @@ def matrix_markdown(rows: list[dict], datasets: list[str],
   lines += [''] + table(
       'Mean over training (the evaluations every row of the dataset has):',
       lambda r: f"{r['training_mean']:.1f}")
-  lines += [''] + table(
-      'Updates/s per seed (card):',
-      lambda r: f"{r['updates_per_second_per_seed']:,.0f} ({card(r['device'])})")
+  lines += [''] + table('Updates/s per seed (card):', rate_cell)
   notes = budget_notes(rows)
   if notes:
     lines += [''] + notes
@@ -169,8 +181,8 @@ def write_whole(path: str, text: str) -> None:
 
 
 def long_csv(rows: list[dict]) -> str:
-  columns = ['method', 'dataset', 'seeds', 'steps', 'score', 'final_mean',
-             'final_std', 'training_mean', 'behaviour_score',
+  columns = ['method', 'dataset', 'seeds', 'programs', 'steps', 'score',
+             'final_mean', 'final_std', 'training_mean', 'behaviour_score',
              'updates_per_second_per_seed', 'device', 'dataset_fingerprint']
   lines = [','.join(columns)]
   for r in rows:

@@ -139,3 +139,39 @@ def test_bad_reports_are_refused_with_one_line_and_no_output(tmp_path):
                     f'--out={tmp_path / "nowhere" / "table"}'], tmp_path)
   assert result.returncode == 1
   assert 'no directory' in result.stderr and 'make it first' in result.stderr
+
+
+def test_a_row_run_in_parts_names_its_program_size(tmp_path):
+  # A 5-seed program runs each seed faster than a 10-seed one, so the rate
+  # of a row run in two parts must not read like a whole row's.
+  base = dict(dataset='hopper-random-mjx-v0', seeds=10, steps=300000,
+              score='normalised', final_mean=6.5, final_std=1.4,
+              training_mean=6.4, behaviour_score=0.0,
+              updates_per_second_per_seed=768.4,
+              device='NVIDIA H100 80GB HBM3', dataset_fingerprint='3fab')
+  report = tmp_path / 'report.csv'
+  _write_report(report, [dict(base, method='cql', programs=2),
+                         dict(base, method='iql', programs=1),
+                         dict(base, method='edac', seeds=9, programs=2)],
+                columns=['method', 'dataset', 'seeds', 'programs', 'steps',
+                         'score', 'final_mean', 'final_std', 'training_mean',
+                         'behaviour_score', 'updates_per_second_per_seed',
+                         'device', 'dataset_fingerprint'])
+  # A report from before parts existed has no programs column: one program.
+  old = tmp_path / 'old.csv'
+  _write_report(old, [dict(base, method='td3_bc',
+                           dataset='hopper-medium-mjx-v0')])
+  out = tmp_path / 'table'
+  result = _matrix([f'--reports={report},{old}', '--methods=cql,iql,edac',
+                    f'--out={out}'], tmp_path)
+  assert result.returncode == 0, result.stderr[-2000:]
+  table = open(str(out) + '.md').read()
+  assert _row_cells(table, 'Updates/s', 'cql') == [
+      '768 (H100, 5-seed programs)', 'not run']
+  assert _row_cells(table, 'Updates/s', 'iql') == ['768 (H100)', 'not run']
+  assert _row_cells(table, 'Updates/s', 'edac') == [
+      '768 (H100, 2 programs)', 'not run']
+  assert _row_cells(table, 'Updates/s', 'td3_bc') == ['not run', '768 (H100)']
+  with open(str(out) + '.csv') as f:
+    programs = {r['method']: r['programs'] for r in csv.DictReader(f)}
+  assert programs == {'cql': '2', 'iql': '1', 'edac': '2', 'td3_bc': '1'}
