@@ -12,11 +12,11 @@ OUT.md has three tables: the final score (mean ± std across seeds, the best
 mean of each column in bold, the behaviour policy's score below), the mean
 over training, and updates/s per seed with the card (and the program size
 where a row ran in parts, since a smaller program runs each seed faster). A
-pair that no report holds reads "not run". The budget must be one budget: a line under the
-tables names every row whose seeds or steps differ from the most common
-ones, and every dataset whose rows trained on different data (the CSV's
-dataset_fingerprint). OUT.csv is the long form, one line per pair present.
-Both files are written whole or not at all.
+pair that no report holds reads "not run". The budget must be one budget: a
+line under the tables names every row whose seeds or steps differ from the
+most common ones, and every dataset whose rows trained on different data
+(the CSV's dataset_fingerprint). OUT.csv is the long form, one line per pair
+present. Both files are written whole or not at all.
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ def read_reports(paths: list[str]) -> tuple[list[dict], list[str]]:
           row['behaviour_score'] = (float(row['behaviour_score'])
                                     if row['behaviour_score'] else None)
           row['seeds'], row['steps'] = int(row['seeds']), int(row['steps'])
-          # Reports written before compare.py ran rows in parts lack it.
+          # Reports from before compare.py ran rows in parts have no column.
           row['programs'] = int(row.get('programs') or 1)
         except ValueError as e:
           raise MatrixError(f'{path}:{line}: {e}; make the report again '
