@@ -97,11 +97,15 @@ def test_two_reports_make_one_table_with_the_budget_checked(tmp_path):
   assert not [p for p in os.listdir(tmp_path) if p.endswith('.tmp')]
 
 
+# The columns compare_matrix.py needs, as a hand-written report has them.
+_REPORT_COLUMNS = ['method', 'dataset', 'seeds', 'steps', 'score',
+                   'final_mean', 'final_std', 'training_mean',
+                   'behaviour_score', 'updates_per_second_per_seed',
+                   'device', 'dataset_fingerprint']
+
+
 def _write_report(path, rows, columns=None):
-  columns = columns or ['method', 'dataset', 'seeds', 'steps', 'score',
-                        'final_mean', 'final_std', 'training_mean',
-                        'behaviour_score', 'updates_per_second_per_seed',
-                        'device', 'dataset_fingerprint']
+  columns = columns or _REPORT_COLUMNS
   with open(path, 'w', newline='') as f:
     writer = csv.DictWriter(f, fieldnames=columns, extrasaction='ignore')
     writer.writeheader()
@@ -153,10 +157,7 @@ def test_a_row_run_in_parts_names_its_program_size(tmp_path):
   _write_report(report, [dict(base, method='cql', programs=2),
                          dict(base, method='iql', programs=1),
                          dict(base, method='edac', seeds=9, programs=2)],
-                columns=['method', 'dataset', 'seeds', 'programs', 'steps',
-                         'score', 'final_mean', 'final_std', 'training_mean',
-                         'behaviour_score', 'updates_per_second_per_seed',
-                         'device', 'dataset_fingerprint'])
+                columns=_REPORT_COLUMNS + ['programs'])
   # A report from before parts existed has no programs column: one program.
   old = tmp_path / 'old.csv'
   _write_report(old, [dict(base, method='td3_bc',
