@@ -43,7 +43,9 @@ seeds of the one program up to float rounding, so that a pair longer than one
 10-minute device call finishes part by part; the report merges a pair's
 parts by seed once all are finished and gives the number of programs.
 A pair already finished in another layout (one program, or another split)
-is neither trained again nor left out of the report.
+is neither trained again nor left out of the report. --part_seeds=A,B,...
+gives the parts' sizes instead of an even split (e.g. 2,8: a 2-seed part that
+fits what is left of a device budget, then the other 8 in one program).
 """
 
 from __future__ import annotations
@@ -82,6 +84,9 @@ _DEADLINE = flags.DEFINE_float('deadline_seconds', None, 'Seconds from this '
                                 'stopped (see the docstring).')
 _PARTS = flags.DEFINE_integer('parts', 1, 'Programs per pair, each training '
                               'consecutive seeds (see the docstring).')
+_PART_SEEDS = flags.DEFINE_list('part_seeds', None, 'Seeds of each part, in '
+                                'order, summing to --seeds (instead of '
+                                '--parts\' even split).')
 
 
 # A pair is started only with this much of --deadline_seconds left, and its
@@ -117,21 +122,39 @@ def run_name(method: str, dataset: str) -> str:
   return f'{method}__{os.path.splitext(os.path.basename(dataset))[0]}'
 
 
-def seed_parts(seeds: int, parts: int) -> list[tuple[int, int]]:
-  """(first seed, seeds) of each part: consecutive, sizes differing by <= 1."""
-  if not 1 <= parts <= seeds:
-    raise app.UsageError(f'--parts={parts} must lie in [1, --seeds={seeds}]')
-  bounds = [seeds * k // parts for k in range(parts + 1)]
+def seed_parts(seeds: int, parts: int,
+               sizes: list[str] | None = None) -> list[tuple[int, int]]:
+  """(first seed, seeds) of each part: consecutive, of the sizes given, else
+  of sizes differing by <= 1."""
+  if sizes is not None:
+    if parts != 1:
+      raise app.UsageError(f'--parts={parts} and --part_seeds both split the '
+                           'seeds; give one')
+    if not all(s.isdigit() and int(s) > 0 for s in sizes) or sum(
+        map(int, sizes)) != seeds:
+      raise app.UsageError(f'--part_seeds={",".join(sizes)} must be positive '
+                           f'integers summing to --seeds={seeds}')
+    bounds = np.cumsum([0, *map(int, sizes)]).tolist()
+  else:
+    if not 1 <= parts <= seeds:
+      raise app.UsageError(f'--parts={parts} must lie in [1, --seeds={seeds}]')
+    bounds = [seeds * k // parts for k in range(parts + 1)]
   return [(a, b - a) for a, b in zip(bounds, bounds[1:])]
+
+
+def layout() -> list[tuple[int, int]]:
+  """The parts that the flags ask for."""
+  return seed_parts(_SEEDS.value, _PARTS.value, _PART_SEEDS.value)
 
 
 def part_dirs(method: str, dataset: str) -> list[tuple[str, int, int]]:
   """(workdir, first seed, seeds) of each part of a pair."""
   base = os.path.join(_ROOT.value, run_name(method, dataset))
-  if _PARTS.value == 1:
+  parts = layout()
+  if len(parts) == 1:
     return [(base, 0, _SEEDS.value)]
   return [(f'{base}__seeds{first}-{first + count - 1}', first, count)
-          for first, count in seed_parts(_SEEDS.value, _PARTS.value)]
+          for first, count in parts]
 
 
 def _has_summary(run_dir: str) -> bool:
@@ -187,7 +210,7 @@ def train_pair(method: str, dataset: str) -> int:
       return 3
     command = [sys.executable, '-m', 'imexbc_jax.cli', *method_flags(method),
                f'--dataset={dataset}', f'--seeds={count}',
-               *([f'--first_seed={first}'] if _PARTS.value > 1 else []),
+               *([f'--first_seed={first}'] if len(layout()) > 1 else []),
                f'--steps={_STEPS.value}', f'--eval_every={_EVAL_EVERY.value}',
                f'--eval_episodes={_EVAL_EPISODES.value}',
                f'--workdir={workdir}',
@@ -260,7 +283,8 @@ def load_parts(run_dirs: list[str]):
                     float).reshape(len(steps), len(seeds), 2)
   merged = dict(summaries[0], seeds=sum(s['seeds'] for s in summaries),
                 first_seed=summaries[0].get('first_seed', 0),
-                programs=len(summaries))
+                programs=len(summaries),
+                program_seeds='+'.join(str(s['seeds']) for s in summaries))
   # Every part's data, so that a table can tell rows (or parts of one row)
   # trained on different bytes under one dataset name.
   merged['dataset_fingerprints'] = sorted(
@@ -334,6 +358,7 @@ def summarize(summary: dict, curves: np.ndarray, normalised: bool) -> dict:
   timing = summary.get('timing', {})
   return dict(
       seeds=summary['seeds'], programs=summary['programs'],
+      program_seeds=summary['program_seeds'],
       steps=summary['steps'],
       score='normalised' if normalised else 'return',
       final_mean=float(final.mean()),
@@ -501,6 +526,7 @@ def main(argv):
   if _DEADLINE.value is not None and _DEADLINE.value <= 0:
     raise app.UsageError(f'--deadline_seconds must be > 0, got '
                          f'{_DEADLINE.value:g}')
+  layout()  # A bad split is a usage error before anything runs.
   pairs = [(m, d) for d in _DATASETS.value for m in _METHODS.value]
   failed = []
   paused = False

@@ -78,6 +78,11 @@ def read_reports(paths: list[str]) -> tuple[list[dict], list[str]]:
           row['seeds'], row['steps'] = int(row['seeds']), int(row['steps'])
           # Reports from before compare.py ran rows in parts have no column.
           row['programs'] = int(row.get('programs') or 1)
+          # A report from before this column split evenly (compare.py's
+          # --parts: consecutive sizes differing by <= 1).
+          n, p = row['seeds'], row['programs']
+          row['program_seeds'] = row.get('program_seeds') or '+'.join(
+              str((k + 1) * n // p - k * n // p) for k in range(p))
         except ValueError as e:
           raise MatrixError(f'{path}:{line}: {e}; make the report again '
                             'with compare.py --report_only') from None
@@ -99,10 +104,11 @@ def rate_cell(row: dict) -> str:
   """Updates/s per seed and the card; a row run in parts says how many
   seeds each program held, because per-seed rates grow as programs shrink."""
   where = card(row['device'])
-  programs = row['programs']
-  if programs > 1:
-    where += (f", {row['seeds'] // programs}-seed programs"
-              if row['seeds'] % programs == 0 else f', {programs} programs')
+  sizes = row['program_seeds'].split('+')
+  if len(sizes) > 1:
+    # One size for an even split ("5-seed programs"), else each ("2+8-seed").
+    where += f", {sizes[0] if len(set(sizes)) == 1 else '+'.join(sizes)}"
+    where += '-seed programs'
   return f"{row['updates_per_second_per_seed']:,.0f} ({where})"
 
 
@@ -181,7 +187,8 @@ def write_whole(path: str, text: str) -> None:
 
 
 def long_csv(rows: list[dict]) -> str:
-  columns = ['method', 'dataset', 'seeds', 'programs', 'steps', 'score',
+  columns = ['method', 'dataset', 'seeds', 'programs', 'program_seeds',
+             'steps', 'score',
              'final_mean', 'final_std', 'training_mean', 'behaviour_score',
              'updates_per_second_per_seed', 'device', 'dataset_fingerprint']
   lines = [','.join(columns)]

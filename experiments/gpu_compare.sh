@@ -20,7 +20,9 @@
 # --parts=2 each pair runs as two 5-seed programs, each of which fits one
 # call (a long row then survives the machine's loss between calls); the
 # parts brought back count too, and a row finished in either layout is not
-# trained again. Another table (e.g. --train_flags=--normalize_observations)
+# trained again. --part_seeds=1,9 (any sizes summing to 10) splits unevenly:
+# a part small enough for what is left of a budget, the rest in one program.
+# Another table (e.g. --train_flags=--normalize_observations)
 # keeps apart with COMPARE_ROOT (instead of runs/compare) and COMPARE_RESULTS.
 # COMPARE_FINGERPRINTS=1 first prints the fingerprints of the four datasets
 # of the table (the check that the device makes this CPU's data).

@@ -236,9 +236,11 @@ def test_parts_of_a_pair_report_as_one_run(tmp_path):
   splits = subprocess.run(
       [sys.executable, '-c', 'import sys; sys.path.insert(0, sys.argv[1]); '
        'import compare; print(compare.seed_parts(5, 2), '
-       'compare.seed_parts(10, 3))', os.path.join(REPO, 'experiments')],
+       'compare.seed_parts(10, 3), compare.seed_parts(10, 1, ["2", "8"]))',
+       os.path.join(REPO, 'experiments')],
       capture_output=True, text=True, timeout=120, check=True).stdout
-  assert splits.split() == '[(0, 2), (2, 3)] [(0, 3), (3, 3), (6, 4)]'.split()
+  assert splits.split() == ('[(0, 2), (2, 3)] [(0, 3), (3, 3), (6, 4)] '
+                            '[(0, 2), (2, 8)]').split()
   rng = np.random.default_rng(3)
   steps = np.array([10, 20, 30])
   scores = rng.normal(50, 10, size=(3, 5))
@@ -256,7 +258,8 @@ def test_parts_of_a_pair_report_as_one_run(tmp_path):
   assert result.returncode == 0, result.stderr[-2000:]
   with open(str(out) + '.csv') as f:
     (row,) = list(csv.DictReader(f))
-  assert (row['seeds'], row['programs']) == ('5', '2')
+  assert (row['seeds'], row['programs'], row['program_seeds']) == (
+      '5', '2', '2+3')
   np.testing.assert_allclose(float(row['final_mean']), scores[-1].mean())
   np.testing.assert_allclose(float(row['final_std']), scores[-1].std(ddof=1))
   np.testing.assert_allclose(float(row['se_within_seeds']),
@@ -264,6 +267,19 @@ def test_parts_of_a_pair_report_as_one_run(tmp_path):
   np.testing.assert_allclose(float(row['training_mean']), scores.mean())
   np.testing.assert_allclose(float(row['updates_per_second_per_seed']), 400.0)
   assert '| iql | 5 (in 2 programs) | 30 |' in open(str(out) + '.md').read()
+  # The same parts named by their sizes; sizes that miss a seed, or a second
+  # split beside them, are one usage line before anything runs.
+  sized = _compare([a for a in args if a != '--parts=2']
+                   + ['--part_seeds=2,3'], tmp_path)
+  assert sized.returncode == 0, sized.stderr[-2000:]
+  with open(str(out) + '.csv') as f:
+    assert [r['program_seeds'] for r in csv.DictReader(f)] == ['2+3']
+  for bad, message in (
+      (['--part_seeds=2,2'], 'summing to --seeds=5'),
+      (['--part_seeds=2,3', '--parts=2'], 'give one')):
+    refused = _compare([a for a in args if a != '--parts=2'] + bad, tmp_path)
+    assert refused.returncode != 0 and message in refused.stderr, (
+        refused.stderr[-2000:])
   # A missing part leaves the pair out rather than reporting 2 of 5 seeds.
   import shutil  # pylint: disable=g-import-not-at-top
   shutil.rmtree(root / 'iql__maze2d-umaze-mjx-v1__seeds2-4')

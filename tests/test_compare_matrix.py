@@ -158,21 +158,33 @@ def test_a_row_run_in_parts_names_its_program_size(tmp_path):
                          dict(base, method='iql', programs=1),
                          dict(base, method='edac', seeds=9, programs=2)],
                 columns=_REPORT_COLUMNS + ['programs'])
+  # --part_seeds: a 2-seed part, then the other 8 in one program.
+  uneven = tmp_path / 'uneven.csv'
+  _write_report(uneven, [dict(base, method='exbc', programs=2,
+                              program_seeds='2+8')],
+                columns=_REPORT_COLUMNS + ['programs', 'program_seeds'])
   # A report from before parts existed has no programs column: one program.
   old = tmp_path / 'old.csv'
   _write_report(old, [dict(base, method='td3_bc',
                            dataset='hopper-medium-mjx-v0')])
   out = tmp_path / 'table'
-  result = _matrix([f'--reports={report},{old}', '--methods=cql,iql,edac',
+  result = _matrix([f'--reports={report},{old},{uneven}',
+                    '--methods=cql,iql,edac,exbc',
                     f'--out={out}'], tmp_path)
   assert result.returncode == 0, result.stderr[-2000:]
   table = open(str(out) + '.md').read()
   assert _row_cells(table, 'Updates/s', 'cql') == [
       '768 (H100, 5-seed programs)', 'not run']
   assert _row_cells(table, 'Updates/s', 'iql') == ['768 (H100)', 'not run']
+  # Nine seeds split evenly: compare.py's parts of 4 and 5.
   assert _row_cells(table, 'Updates/s', 'edac') == [
-      '768 (H100, 2 programs)', 'not run']
+      '768 (H100, 4+5-seed programs)', 'not run']
+  assert _row_cells(table, 'Updates/s', 'exbc') == [
+      '768 (H100, 2+8-seed programs)', 'not run']
   assert _row_cells(table, 'Updates/s', 'td3_bc') == ['not run', '768 (H100)']
   with open(str(out) + '.csv') as f:
-    programs = {r['method']: r['programs'] for r in csv.DictReader(f)}
-  assert programs == {'cql': '2', 'iql': '1', 'edac': '2', 'td3_bc': '1'}
+    programs = {r['method']: (r['programs'], r['program_seeds'])
+                for r in csv.DictReader(f)}
+  assert programs == {'cql': ('2', '5+5'), 'iql': ('1', '10'),
+                      'edac': ('2', '4+5'), 'exbc': ('2', '2+8'),
+                      'td3_bc': ('1', '10')}
