@@ -188,9 +188,9 @@ def write_whole(path: str, text: str) -> None:
 
 def long_csv(rows: list[dict]) -> str:
   columns = ['method', 'dataset', 'seeds', 'programs', 'program_seeds',
-             'steps', 'score',
-             'final_mean', 'final_std', 'training_mean', 'behaviour_score',
-             'updates_per_second_per_seed', 'device', 'dataset_fingerprint']
+             'steps', 'score', 'final_mean', 'final_std', 'training_mean',
+             'behaviour_score', 'updates_per_second_per_seed', 'device',
+             'dataset_fingerprint']
   lines = [','.join(columns)]
   for r in rows:
     lines.append(','.join('' if r[c] is None else str(r[c]) for c in columns))
