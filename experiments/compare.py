@@ -198,7 +198,8 @@ def train_pair(method: str, dataset: str) -> int:
     for run_dir in finished:
       print(f'== {os.path.basename(run_dir)}: finished earlier', flush=True)
     return 0
-  for workdir, first, count in part_dirs(method, dataset):
+  parts = part_dirs(method, dataset)
+  for workdir, first, count in parts:
     name = os.path.basename(workdir)
     if _has_summary(workdir):
       print(f'== {name}: finished earlier', flush=True)
@@ -210,7 +211,7 @@ def train_pair(method: str, dataset: str) -> int:
       return 3
     command = [sys.executable, '-m', 'imexbc_jax.cli', *method_flags(method),
                f'--dataset={dataset}', f'--seeds={count}',
-               *([f'--first_seed={first}'] if len(layout()) > 1 else []),
+               *([f'--first_seed={first}'] if len(parts) > 1 else []),
                f'--steps={_STEPS.value}', f'--eval_every={_EVAL_EVERY.value}',
                f'--eval_episodes={_EVAL_EPISODES.value}',
                f'--workdir={workdir}',
