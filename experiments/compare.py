@@ -262,8 +262,7 @@ _PER_SEED = ('per_seed_normalized_scores', 'per_seed_return_se',
 def load_parts(run_dirs: list[str]):
   """The finished parts of one pair (one directory, or the --parts ones) as
   one run: (summary, steps (T,), curves (T, S, 2) of [return, normalised
-  score]), seeds in index order; the timing is the mean over the parts'
-  programs."""
+  score]), seeds in index order; the timing is the whole row's (below)."""
   loaded = [_read_run(d) for d in run_dirs]
   summaries = [s for s, _, _ in loaded]
   firsts = [s.get('first_seed', 0) for s in summaries]
@@ -304,10 +303,20 @@ def load_parts(run_dirs: list[str]):
     merged['final_return_mean'] = float(np.mean(merged['per_seed_returns']))
   timings = [s.get('timing', {}) for s in summaries]
   merged['timing'] = dict(timings[0])
-  for key in ('updates_per_second_per_seed', 'seed_updates_per_second'):
-    values = [t.get(key) for t in timings]
-    merged['timing'][key] = (None if None in values
-                             else float(np.mean(values)))
+  sizes = np.array([s['seeds'] for s in summaries], float)
+  per_seed = [t.get('updates_per_second_per_seed') for t in timings]
+  throughput = [t.get('seed_updates_per_second') for t in timings]
+  # Weighted by seeds, so that a 1+9 split reads as its 9-seed program more
+  # than its 1-seed one; an even split gives each program's rate. Seed-updates
+  # per second are the row's all over its training time: part i trains
+  # steps x seeds_i of them at its own rate.
+  if len(summaries) > 1:  # One program's figures stay as it wrote them.
+    merged['timing']['updates_per_second_per_seed'] = (
+        None if None in per_seed
+        else float(np.average(per_seed, weights=sizes)))
+    merged['timing']['seed_updates_per_second'] = (
+        None if None in throughput
+        else float(sizes.sum() / np.sum(sizes / np.array(throughput))))
   return merged, steps, curves
 
 

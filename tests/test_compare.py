@@ -265,7 +265,11 @@ def test_parts_of_a_pair_report_as_one_run(tmp_path):
   np.testing.assert_allclose(float(row['se_within_seeds']),
                              se.mean() * 100 / 200.0)
   np.testing.assert_allclose(float(row['training_mean']), scores.mean())
-  np.testing.assert_allclose(float(row['updates_per_second_per_seed']), 400.0)
+  # Seeds 0-1 at 500 updates/s each, seeds 2-4 at 300: the mean seed's rate,
+  # and all 5 x 30 seed-updates over the 2x30/1000 + 3x30/900 s they took.
+  np.testing.assert_allclose(float(row['updates_per_second_per_seed']), 380.0)
+  np.testing.assert_allclose(float(row['seed_updates_per_second']),
+                             5 / (2 / 1000 + 3 / 900))
   assert '| iql | 5 (in 2 programs) | 30 |' in open(str(out) + '.md').read()
   # The same parts named by their sizes; sizes that miss a seed, or a second
   # split beside them, are one usage line before anything runs.
