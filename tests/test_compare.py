@@ -342,6 +342,32 @@ def test_a_table_holds_rows_run_whole_and_in_parts(tmp_path):
                                split[-1].std(ddof=1))
 
 
+def test_a_new_split_trains_only_the_seeds_its_finished_parts_miss(tmp_path):
+  """Parts finished under --part_seeds=1,1,2 are kept by --part_seeds=1,1,1,1,
+  which shares their directories, and only seeds 2 and 3 are trained (issue
+  7's walker2d CQL: 1,4,5 finished its first two parts, 1,4,2,3 goes on)."""
+  rng = np.random.default_rng(11)
+  steps = np.array([10, 20])
+  root = tmp_path / 'runs'
+  for first in (0, 1):
+    _fake_run(str(root / f'iql__maze2d-umaze-mjx-v1__seeds{first}-{first}'),
+              rng.normal(50, 10, (2, 1)), steps, rng.uniform(1, 3, 1),
+              first_seed=first)
+  # The data file is absent, so the first part trained fails at once.
+  result = _compare(['--methods=iql', '--seeds=4', '--part_seeds=1,1,1,1',
+                     f'--datasets={tmp_path}/maze2d-umaze-mjx-v1.hdf5',
+                     f'--root={root}', f'--out={tmp_path / "cmp"}'], tmp_path)
+  assert result.returncode != 0
+  for first in (0, 1):
+    assert (f'== iql__maze2d-umaze-mjx-v1__seeds{first}-{first}: finished '
+            'earlier') in result.stdout, result.stdout
+  started = [line for line in result.stdout.splitlines()
+             if '--algo=iql' in line]
+  assert len(started) == 1, result.stdout
+  assert started[0].startswith('== iql__maze2d-umaze-mjx-v1__seeds2-2: ')
+  assert '--seeds=1 --first_seed=2 ' in started[0]
+
+
 def test_sweep_runs_a_baseline_in_two_parts(tmp_path):
   """--parts=2 trains seeds 0 and 1 as two imexbc-train programs."""
   data = tmp_path / 'maze-tiny.hdf5'
