@@ -343,9 +343,10 @@ def test_a_table_holds_rows_run_whole_and_in_parts(tmp_path):
 
 
 def test_a_new_split_trains_only_the_seeds_its_finished_parts_miss(tmp_path):
-  """Parts finished under --part_seeds=1,1,2 are kept by --part_seeds=1,1,1,1,
-  which shares their directories, and only seeds 2 and 3 are trained (issue
-  7's walker2d CQL: 1,4,5 finished its first two parts, 1,4,2,3 goes on)."""
+  """The finished first two parts of --part_seeds=1,1,2 (seeds 0 and 1) are
+  kept by --part_seeds=1,1,1,1, which names them alike, and the first part it
+  trains is seed 2's (issue 7's walker2d CQL: 1,4,5 finished its first two
+  parts, 1,4,2,3 goes on)."""
   rng = np.random.default_rng(11)
   steps = np.array([10, 20])
   root = tmp_path / 'runs'
