@@ -67,10 +67,11 @@ def main(argv):
 
   task = run.config['task']
   env = tasks.make_env(task)
-  # The same guard as imexbc-eval's: this many CPU episodes would hang.
-  problem = evaluate.cpu_batch_problem(env, mean.shape[0] * _EPISODES.value)
+  # The same guard as imexbc-eval's: the evaluators step CPU episodes in
+  # batches small enough not to hang, but one episode of every seed must fit.
+  problem = evaluate.cpu_seed_problem(env, mean.shape[0])
   if problem:
-    sys.exit(f'actor_width.py: error: seeds x --episodes = {problem}')
+    sys.exit(f"actor_width.py: error: the run's {problem}")
   key = train.eval_key(run.config['run']['seed'])
   length = tasks.episode_length(task)
   mode_returns = evaluate.make_evaluator(

@@ -51,10 +51,11 @@ def main(argv):
     data = registry.load(info)
   except (OSError, ValueError) as e:  # DatasetError included.
     sys.exit(f'plain_bc_probe.py: error: {e}')
-  # The same guard as imexbc-train's: this many CPU episodes would hang.
-  problem = evaluate.cpu_batch_problem(env, _SEEDS.value * _EPISODES.value)
+  # The same guard as imexbc-train's: the evaluators step CPU episodes in
+  # batches small enough not to hang, but one episode of every seed must fit.
+  problem = evaluate.cpu_seed_problem(env, _SEEDS.value)
   if problem:
-    sys.exit(f'plain_bc_probe.py: error: --seeds x --episodes = {problem}')
+    sys.exit(f'plain_bc_probe.py: error: --seeds: {problem}')
   obs, actions = data.observations, data.actions
   actor = networks.TanhGaussianActor(tuple(int(w) for w in _HIDDEN.value),
                                      actions.shape[1])

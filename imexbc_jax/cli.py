@@ -455,11 +455,19 @@ def _env_sizes(env):
   return int(obs.shape[-1]), int(env.action_size)
 
 
-def _check_cpu_eval_batch(env, num_envs: int) -> None:
+def _check_cpu_eval_batch(env, num_seeds: int, episodes: int) -> None:
+  """Refuses seeds that cannot be evaluated here; says when episodes are
+  stepped in sequential batches (the CPU deadlock of jaxlib < 0.11)."""
   from imexbc_jax.envs import evaluate as evaluate_lib  # pylint: disable=g-import-not-at-top
-  problem = evaluate_lib.cpu_batch_problem(env, num_envs)
+  problem = evaluate_lib.cpu_seed_problem(env, num_seeds)
   if problem:
-    raise UserError(f'--seeds x --eval_episodes = {problem}')
+    raise UserError(f'--seeds: {problem}')
+  batches = evaluate_lib.evaluation_batches(env, num_seeds, episodes)
+  if batches > 1:
+    logging.info('evaluation: %d seeds x %d episodes in %d sequential '
+                 'batches (at most %d episodes at once: the CPU deadlock of '
+                 'jaxlib < 0.11)', num_seeds, episodes, batches,
+                 evaluate_lib.cpu_batch_limit(env))
 
 
 def run_training() -> dict:
@@ -500,7 +508,7 @@ def run_training() -> dict:
         f'of size {dataset.act_dim}, but {info.task} has {obs_dim} and '
         f'{act_dim}; pass the matching --env or another dataset')
 
-  _check_cpu_eval_batch(env, run.seeds * run.eval_episodes)
+  _check_cpu_eval_batch(env, run.seeds, run.eval_episodes)
   from imexbc_jax import algos  # pylint: disable=g-import-not-at-top
   # The observation statistics, when normalising: part of the config, so
   # config.json and the run identity hold them.

@@ -57,9 +57,9 @@ def run_evaluation() -> dict:
   task = config['task']
   env = tasks.make_env(task)
   num_seeds = int(jax.tree_util.tree_leaves(run.actor_params)[0].shape[0])
-  problem = evaluate_lib.cpu_batch_problem(env, num_seeds * episodes)
+  problem = evaluate_lib.cpu_seed_problem(env, num_seeds)
   if problem:
-    raise UserError(f'seeds x --episodes = {problem}')
+    raise UserError(f'the run\'s {problem}')
   evaluate = evaluate_lib.make_evaluator(env, run.algorithm.policy, episodes,
                                          tasks.episode_length(task))
   result = evaluate(run.actor_params, train.eval_key(seed))

@@ -206,15 +206,43 @@ def test_tiny_run_end_to_end(tmp_path):
   assert 'updates/s per seed' in result.stderr
 
 
-def test_cpu_evaluation_batch_that_would_deadlock_is_refused(files, forked_cli):
+def _old_cpu_jaxlib():
+  import jax  # pylint: disable=g-import-not-at-top
   import jaxlib  # pylint: disable=g-import-not-at-top
-  if tuple(int(p) for p in jaxlib.__version__.split('.')[:2]) >= (0, 11):
+  return jax.default_backend() == 'cpu' and tuple(
+      int(p) for p in jaxlib.__version__.split('.')[:2]) < (0, 11)
+
+
+def test_cpu_evaluation_seeds_that_would_deadlock_are_refused(files,
+                                                              forked_cli):
+  if not _old_cpu_jaxlib():
     pytest.skip('the deadlock is specific to jaxlib < 0.11 on the CPU')
   workdir = files / 'out'
+  # hopper's limit is 2777 parallel episodes: one per seed is too many here.
   result = forked_cli.run(
       [f'--dataset={files}/hopper-small.hdf5', '--env=hopper',
-       '--batch_size=64', '--seeds=3', '--eval_episodes=1000', '--steps=1000',
+       '--batch_size=64', '--seeds=2778', '--eval_episodes=2', '--steps=1000',
        f'--workdir={workdir}'], files)
   assert result.returncode == 2
   assert 'would hang' in _error_line(result)
   assert not workdir.exists()
+
+
+def test_cpu_evaluation_above_the_deadlock_size_runs_in_batches(monkeypatch):
+  if not _old_cpu_jaxlib():
+    pytest.skip('the batches are specific to jaxlib < 0.11 on the CPU')
+  # In-process: a whole run of 3 x 1000 hopper episodes takes minutes here.
+  from imexbc_jax import cli  # pylint: disable=g-import-not-at-top
+  from imexbc_jax.envs import tasks  # pylint: disable=g-import-not-at-top
+  said = []
+  monkeypatch.setattr(cli.logging, 'info',
+                      lambda fmt, *args: said.append(fmt % args))
+  env = tasks.make_env('hopper')
+  # 3 x 1000 = 3000 parallel episodes would deadlock; 2 batches of 500 don't.
+  cli._check_cpu_eval_batch(env, 3, 1000)  # pylint: disable=protected-access
+  assert said == ['evaluation: 3 seeds x 1000 episodes in 2 sequential '
+                  'batches (at most 2777 episodes at once: the CPU deadlock '
+                  'of jaxlib < 0.11)']
+  said.clear()
+  cli._check_cpu_eval_batch(env, 3, 900)  # pylint: disable=protected-access
+  assert not said

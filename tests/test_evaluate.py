@@ -20,6 +20,7 @@ import pytest
 
 from imexbc_jax import envs
 from imexbc_jax.data import generate
+from imexbc_jax.envs import evaluate as evaluate_lib
 from imexbc_jax.envs import scores
 
 EPISODES = 4
@@ -187,6 +188,92 @@ def test_sampling_evaluator_shares_states_and_draws_per_seed():
   assert not np.array_equal(first.returns[0], first.returns[1])
   np.testing.assert_array_equal(jax.device_get(sampled(same, KEY)).returns,
                                 first.returns)
+
+
+def _point_params():
+  point = _PointEnv()
+  w = 0.5 * jax.random.normal(jax.random.PRNGKey(3),
+                              (point.observation_size, point.action_size))
+  return point, {'w': jnp.stack([w, -w]),
+                 'b': jnp.zeros((2, point.action_size))}
+
+
+@pytest.mark.parametrize('max_batch, batches', [(8, 3), (19, 2), (20, 1)])
+def test_split_batches_give_the_unsplit_results(max_batch, batches):
+  point, params = _point_params()
+  episodes = 10
+  whole = jax.device_get(envs.make_evaluator(
+      point, linear_policy, episodes, 30, max_batch=None)(params, KEY))
+  split = jax.device_get(envs.make_evaluator(
+      point, linear_policy, episodes, 30, max_batch=max_batch)(params, KEY))
+  assert evaluate_lib.evaluation_batches(point, 2, episodes,
+                                         max_batch) == batches
+  assert split.returns.shape == split.lengths.shape == (2, episodes)
+  # The same initial states in the same order; batch-size rounding only.
+  np.testing.assert_array_equal(split.lengths, whole.lengths)
+  np.testing.assert_allclose(split.returns, whole.returns, rtol=1e-5)
+  assert not np.allclose(whole.returns[0], whole.returns[1])
+  assert int(split.steps) == split.lengths.max()
+
+
+class _SameStartPointEnv(_PointEnv):
+  """Every episode starts at the same point: only the draws tell them apart."""
+
+  def reset(self, key):
+    return super().reset(jax.random.PRNGKey(5))
+
+
+def test_split_sampling_batches_draw_their_own_actions():
+  _, params = _point_params()
+
+  def noisy(p, obs, key):
+    return jnp.tanh(obs @ p['w'] + p['b']
+                    + jax.random.normal(key, obs.shape))
+
+  # 2 seeds x 8 episodes as 8 batches of one episode per seed: were the
+  # action keys not folded with the batch, all 8 episodes would be the same.
+  sampled = envs.make_sampling_evaluator(_SameStartPointEnv(), noisy, 8, 30,
+                                         max_batch=2)
+  first = jax.device_get(sampled(params, KEY))
+  assert first.returns.shape == (2, 8)
+  assert len(set(first.returns[0].tolist())) == 8
+  np.testing.assert_array_equal(jax.device_get(sampled(params, KEY)).returns,
+                                first.returns)
+
+
+def test_batch_limit_needs_room_for_one_episode_per_seed():
+  point, params = _point_params()
+  with pytest.raises(ValueError, match='2 seeds exceed the 1-episode'):
+    envs.make_evaluator(point, linear_policy, 4, 30, max_batch=1)(params, KEY)
+  with pytest.raises(ValueError, match='max_batch must be'):
+    envs.make_evaluator(point, linear_policy, 4, 30, max_batch='all')
+
+
+def test_cpu_batch_limit(env):
+  import jaxlib  # pylint: disable=g-import-not-at-top
+  # No MJX system, no solver: no limit.
+  assert evaluate_lib.cpu_batch_limit(_PointEnv()) is None
+  old_cpu = (jax.default_backend() == 'cpu' and tuple(
+      int(p) for p in jaxlib.__version__.split('.')[:2]) < (0, 11))
+  if not old_cpu:
+    assert evaluate_lib.cpu_batch_limit(env) is None
+    return
+  # hopper: nv = 6, so the split starts at ceil(2e5 / 72) = 2778 envs.
+  assert evaluate_lib.cpu_batch_limit(env) == 2777
+  assert evaluate_lib.evaluation_batches(env, 3, 1000) == 2
+  assert evaluate_lib.cpu_seed_problem(env, 2777) is None
+  assert 'would hang' in evaluate_lib.cpu_seed_problem(env, 2778)
+  assert evaluate_lib.cpu_batch_problem(env, 2777) is None
+  assert 'would hang' in evaluate_lib.cpu_batch_problem(env, 2778)
+
+
+@pytest.mark.slow
+def test_split_mjx_batches_give_the_unsplit_results(env, params, result):
+  # Own compile (the batched program); S * E = 8 episodes as 4 batches of 2.
+  split = jax.device_get(envs.make_evaluator(
+      env, linear_policy, EPISODES, MAX_STEPS, max_batch=2)(params, KEY))
+  np.testing.assert_array_equal(split.lengths, result.lengths)
+  np.testing.assert_allclose(split.returns, result.returns, rtol=1e-4)
 
 
 @pytest.mark.slow

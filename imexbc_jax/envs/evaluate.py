@@ -4,9 +4,12 @@ All seeds x episodes step together under one ``lax.while_loop`` that stops as
 soon as every episode has ended, so short (falling) episodes cost little.
 This module imports jax only; the env is passed in by the caller.
 
-On CPU, keep S * E <= 800 for walker2d and halfcheetah (nv = 9): jaxlib 0.10.2
-splits batched LAPACK Cholesky calls (MJX's Newton solver) of that size over
-the thread pool the step itself runs on, which can deadlock with few cores.
+On the CPU with jaxlib < 0.11, S * E parallel episodes of walker2d and
+halfcheetah (nv = 9) deadlock from 824 on: jaxlib splits batched LAPACK
+Cholesky calls (MJX's Newton solver) of that size over the thread pool the step
+itself runs on. The evaluators there step the episodes in sequential batches
+below that size (``max_batch='auto'``), which changes nothing per episode for
+a deterministic policy.
 """
 
 from __future__ import annotations
@@ -42,14 +45,30 @@ class EvalResult:
   steps: jax.Array
 
 
-def _make_rollout(env, act, episodes: int, max_steps: int):
+def _chunk_size(episodes: int, num_seeds: int, max_batch: int | None) -> int:
+  """Episodes per sequential batch: all of them unless S * E > max_batch."""
+  if max_batch is None or num_seeds * episodes <= max_batch:
+    return episodes
+  per_batch = max_batch // num_seeds
+  if per_batch < 1:
+    raise ValueError(f'{num_seeds} seeds exceed the {max_batch}-episode '
+                     f'batch limit even at one episode per seed')
+  batches = -(-episodes // per_batch)
+  return -(-episodes // batches)  # as even as the batch count allows
+
+
+def _make_rollout(env, act, episodes: int, max_steps: int,
+                  max_batch: int | None = None):
   """Builds the shared rollout loop.
 
   Args:
     env: an unwrapped brax env (no auto-reset, no episode wrapper).
-    act: ``act(params, obs[S, E, obs_dim], key) -> actions[S, E, act_dim]``.
+    act: ``act(params, obs[S, C, obs_dim], key) -> actions[S, C, act_dim]``.
     episodes: E, episodes per seed.
     max_steps: time limit; episodes still running then are truncated.
+    max_batch: most episodes (S * C) stepped at once; above it the E episodes
+      run as sequential batches of C, the same initial states in the same
+      order, each batch with its own action keys. None: all at once.
 
   Returns:
     ``rollout(params, num_seeds, key) -> EvalResult`` (not jitted).
@@ -57,16 +76,17 @@ def _make_rollout(env, act, episodes: int, max_steps: int):
   if episodes < 1 or max_steps < 1:
     raise ValueError(
         f'episodes and max_steps must be >= 1, got {episodes}, {max_steps}')
+  if max_batch is not None and max_batch < 1:
+    raise ValueError(f'max_batch must be >= 1 or None, got {max_batch}')
   reset = jax.vmap(env.reset)
   step = jax.vmap(jax.vmap(env.step))  # over seeds, then episodes
 
-  def rollout(params, num_seeds: int, key: jax.Array) -> EvalResult:
-    reset_key, action_key = jax.random.split(key)
-    # Every seed starts from the same E states (common random numbers).
-    state = reset(jax.random.split(reset_key, episodes))
+  def run_batch(params, num_seeds, reset_keys, action_key):
+    # Every seed starts from the same states (common random numbers).
+    state = reset(reset_keys)
     state = jax.tree.map(
         lambda x: jnp.broadcast_to(x, (num_seeds,) + x.shape), state)
-    shape = (num_seeds, episodes)
+    shape = (num_seeds, reset_keys.shape[0])
 
     def cond(carry):
       t, _, _, _, alive = carry
@@ -90,7 +110,38 @@ def _make_rollout(env, act, episodes: int, max_steps: int):
     init = (jnp.int32(0), state, jnp.zeros(shape, jnp.float32),
             jnp.zeros(shape, jnp.int32), jnp.ones(shape, bool))
     t, _, returns, lengths, _ = jax.lax.while_loop(cond, body, init)
-    return EvalResult(returns=returns, lengths=lengths, steps=t)
+    return returns, lengths, t
+
+  def rollout(params, num_seeds: int, key: jax.Array) -> EvalResult:
+    reset_key, action_key = jax.random.split(key)
+    reset_keys = jax.random.split(reset_key, episodes)
+    size = _chunk_size(episodes, num_seeds, max_batch)
+    if size == episodes:
+      returns, lengths, t = run_batch(params, num_seeds, reset_keys,
+                                      action_key)
+      return EvalResult(returns=returns, lengths=lengths, steps=t)
+    batches = -(-episodes // size)
+    # The last batch is filled up with repeats of the first episodes, which
+    # are dropped afterwards.
+    padded = jnp.concatenate(
+        [reset_keys, reset_keys[:batches * size - episodes]])
+    padded = padded.reshape((batches, size) + reset_keys.shape[1:])
+
+    def one_batch(args):
+      index, keys = args
+      return run_batch(params, num_seeds, keys,
+                       jax.random.fold_in(action_key, index))
+
+    # lax.map, not a Python loop: one compiled batch, whatever the count.
+    returns, lengths, _ = jax.lax.map(
+        one_batch, (jnp.arange(batches), padded))
+
+    def unbatch(x):  # (batches, S, size) -> (S, E)
+      return jnp.moveaxis(x, 0, 1).reshape(num_seeds, -1)[:, :episodes]
+
+    lengths = unbatch(lengths)
+    return EvalResult(returns=unbatch(returns), lengths=lengths,
+                      steps=jnp.max(lengths))
 
   return rollout
 
@@ -110,7 +161,8 @@ def _over_seeds(rollout):
 
 
 def make_evaluator(env, policy_apply: PolicyApply, episodes: int,
-                   max_steps: int = EPISODE_LENGTH):
+                   max_steps: int = EPISODE_LENGTH,
+                   max_batch: int | str | None = 'auto'):
   """Makes a jitted evaluator of a deterministic policy over many seeds.
 
   Args:
@@ -119,6 +171,9 @@ def make_evaluator(env, policy_apply: PolicyApply, episodes: int,
       actions[E, act_dim]`` in [-1, 1]; deterministic.
     episodes: E, episodes per seed. All seeds share the same E initial states.
     max_steps: time limit of an episode.
+    max_batch: most episodes (S * E) stepped at once; more run as sequential
+      batches, with the same results. 'auto': ``cpu_batch_limit(env)``, a
+      limit only where the CPU deadlock applies; None: no limit.
 
   Returns:
     ``evaluate(policy_params, key) -> EvalResult``: ``policy_params`` is a
@@ -127,20 +182,23 @@ def make_evaluator(env, policy_apply: PolicyApply, episodes: int,
   """
   act_seeds = jax.vmap(policy_apply)
   rollout = _make_rollout(
-      env, lambda params, obs, _: act_seeds(params, obs), episodes, max_steps)
+      env, lambda params, obs, _: act_seeds(params, obs), episodes, max_steps,
+      _resolve_max_batch(env, max_batch))
 
   return _over_seeds(rollout)
 
 
 def make_sampling_evaluator(env, sample_apply: Callable[[Any, jax.Array,
                                                          jax.Array], jax.Array],
-                            episodes: int, max_steps: int = EPISODE_LENGTH):
+                            episodes: int, max_steps: int = EPISODE_LENGTH,
+                            max_batch: int | str | None = 'auto'):
   """Makes a jitted evaluator of a stochastic policy over many seeds.
 
   Like ``make_evaluator``, with the same initial states for the same ``key``,
   but each step's actions are drawn: ``sample_apply(params_one_seed,
   obs[E, obs_dim], key) -> actions[E, act_dim]`` in [-1, 1], with a key of its
-  own per seed and step.
+  own per seed and step (and batch, when ``max_batch`` splits the episodes:
+  the draws then differ from an unsplit run's, their distribution does not).
 
   Returns:
     ``evaluate(policy_params, key) -> EvalResult``.
@@ -150,12 +208,14 @@ def make_sampling_evaluator(env, sample_apply: Callable[[Any, jax.Array,
     return jax.vmap(sample_apply)(params, obs,
                                   jax.random.split(key, num_seeds))
 
-  rollout = _make_rollout(env, act, episodes, max_steps)
+  rollout = _make_rollout(env, act, episodes, max_steps,
+                          _resolve_max_batch(env, max_batch))
 
   return _over_seeds(rollout)
 
 
-def make_random_evaluator(env, episodes: int, max_steps: int = EPISODE_LENGTH):
+def make_random_evaluator(env, episodes: int, max_steps: int = EPISODE_LENGTH,
+                          max_batch: int | str | None = 'auto'):
   """Makes a jitted evaluator of the uniform-random policy (D4RL's R_min).
 
   Actions are drawn i.i.d. uniform in [-1, 1] per step and episode. With the
@@ -165,6 +225,7 @@ def make_random_evaluator(env, episodes: int, max_steps: int = EPISODE_LENGTH):
     env: an unwrapped brax env, e.g. from ``make_env``.
     episodes: E, number of episodes.
     max_steps: time limit of an episode.
+    max_batch: as ``make_evaluator``'s (split batches draw other actions).
 
   Returns:
     ``evaluate(key) -> EvalResult`` with S = 1.
@@ -175,7 +236,8 @@ def make_random_evaluator(env, episodes: int, max_steps: int = EPISODE_LENGTH):
     return jax.random.uniform(
         key, obs.shape[:-1] + (action_size,), minval=-1.0, maxval=1.0)
 
-  rollout = _make_rollout(env, act, episodes, max_steps)
+  rollout = _make_rollout(env, act, episodes, max_steps,
+                          _resolve_max_batch(env, max_batch))
   return jax.jit(lambda key: rollout(None, 1, key))
 
 
@@ -214,21 +276,70 @@ def summarize(returns) -> dict[str, Any]:
   }
 
 
-def cpu_batch_problem(env, num_envs: int):
-  """Why ``num_envs`` parallel episodes would hang here, or None.
+def cpu_batch_limit(env) -> int | None:
+  """Most parallel episodes that cannot hang here, or None for no limit.
 
   jaxlib < 0.11 on the CPU deadlocks in MJX's batched Cholesky once the batch
   is split across a thread pool that the step itself occupies (seen on 2
-  cores). The split happens at batch * nv^3 / 3 >= 2e5.
+  cores). The split happens at batch * nv^3 / 3 >= 2e5. Envs without MJX's
+  ``sys`` (no solver) have no limit.
   """
   import jaxlib  # pylint: disable=g-import-not-at-top
   major_minor = tuple(int(p) for p in jaxlib.__version__.split('.')[:2])
   if jax.default_backend() != 'cpu' or major_minor >= (0, 11):
     return None
-  nv = int(env.sys.nv)
-  limit = math.ceil(2e5 / (nv ** 3 / 3))
-  if num_envs < limit:
+  system = getattr(env, 'sys', None)
+  if system is None:
     return None
+  nv = int(system.nv)
+  return math.ceil(2e5 / (nv ** 3 / 3)) - 1
+
+
+def _resolve_max_batch(env, max_batch: int | str | None) -> int | None:
+  if max_batch == 'auto':
+    return cpu_batch_limit(env)
+  if isinstance(max_batch, str):
+    raise ValueError(f"max_batch must be an int, None or 'auto', got "
+                     f'{max_batch!r}')
+  return max_batch
+
+
+def evaluation_batches(env, num_seeds: int, episodes: int,
+                       max_batch: int | str | None = 'auto') -> int:
+  """How many sequential batches the evaluators step E episodes of S seeds
+  in (1: all at once); ValueError when even one episode per seed is too many.
+  """
+  size = _chunk_size(episodes, num_seeds, _resolve_max_batch(env, max_batch))
+  return -(-episodes // size)
+
+
+def cpu_seed_problem(env, num_seeds: int):
+  """Why ``num_seeds`` seeds cannot be evaluated here, or None.
+
+  The evaluators split episodes into batches below ``cpu_batch_limit``, but
+  one episode of every seed must fit one batch.
+  """
+  limit = cpu_batch_limit(env)
+  if limit is None or num_seeds <= limit:
+    return None
+  import jaxlib  # pylint: disable=g-import-not-at-top
+  return (f'{num_seeds} seeds evaluated in parallel would hang on the CPU '
+          f'with jaxlib {jaxlib.__version__} (batched Cholesky deadlock at > '
+          f'{limit} envs for this {int(env.sys.nv)}-dof task); train at most '
+          f'{limit} seeds a run here, or use a GPU')
+
+
+def cpu_batch_problem(env, num_envs: int):
+  """Why ``num_envs`` episodes stepped at once would hang here, or None.
+
+  For code that steps its own batch whole (the evaluators split theirs: see
+  ``cpu_batch_limit``).
+  """
+  limit = cpu_batch_limit(env)
+  if limit is None or num_envs <= limit:
+    return None
+  import jaxlib  # pylint: disable=g-import-not-at-top
   return (f'{num_envs} parallel episodes would hang on the CPU with jaxlib '
-          f'{jaxlib.__version__} (batched Cholesky deadlock at >= {limit} envs '
-          f'for this {nv}-dof task); use fewer evaluation episodes, or a GPU')
+          f'{jaxlib.__version__} (batched Cholesky deadlock at >= {limit + 1} '
+          f'envs for this {int(env.sys.nv)}-dof task); use fewer evaluation '
+          f'episodes, or a GPU')
