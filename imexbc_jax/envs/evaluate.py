@@ -37,7 +37,8 @@ class EvalResult:
     returns: (S, E) float32, undiscounted return of each episode.
     lengths: (S, E) int32, steps each episode ran (terminal step included;
       ``max_steps`` for episodes cut by the time limit).
-    steps: () int32, while-loop iterations actually run: the longest episode.
+    steps: () int32, the longest episode: the while-loop iterations run
+      (those of the longest batch, when the episodes run in batches).
   """
 
   returns: jax.Array
@@ -45,7 +46,8 @@ class EvalResult:
   steps: jax.Array
 
 
-def _chunk_size(episodes: int, num_seeds: int, max_batch: int | None) -> int:
+def _episodes_per_batch(episodes: int, num_seeds: int,
+                        max_batch: int | None) -> int:
   """Episodes per sequential batch: all of them unless S * E > max_batch."""
   if max_batch is None or num_seeds * episodes <= max_batch:
     return episodes
@@ -115,7 +117,7 @@ def _make_rollout(env, act, episodes: int, max_steps: int,
   def rollout(params, num_seeds: int, key: jax.Array) -> EvalResult:
     reset_key, action_key = jax.random.split(key)
     reset_keys = jax.random.split(reset_key, episodes)
-    size = _chunk_size(episodes, num_seeds, max_batch)
+    size = _episodes_per_batch(episodes, num_seeds, max_batch)
     if size == episodes:
       returns, lengths, t = run_batch(params, num_seeds, reset_keys,
                                       action_key)
@@ -309,7 +311,8 @@ def evaluation_batches(env, num_seeds: int, episodes: int,
   """How many sequential batches the evaluators step E episodes of S seeds
   in (1: all at once); ValueError when even one episode per seed is too many.
   """
-  size = _chunk_size(episodes, num_seeds, _resolve_max_batch(env, max_batch))
+  size = _episodes_per_batch(episodes, num_seeds,
+                             _resolve_max_batch(env, max_batch))
   return -(-episodes // size)
 
 
