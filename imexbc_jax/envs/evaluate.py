@@ -316,20 +316,26 @@ def evaluation_batches(env, num_seeds: int, episodes: int,
   return -(-episodes // size)
 
 
+def _hang_problem(env, count: int, what: str, remedy: str):
+  """The one-line reason ``count`` envs at once would hang here, or None."""
+  limit = cpu_batch_limit(env)
+  if limit is None or count <= limit:
+    return None
+  import jaxlib  # pylint: disable=g-import-not-at-top
+  return (f'{count} {what} would hang on the CPU with jaxlib '
+          f'{jaxlib.__version__} (batched Cholesky deadlock at >= {limit + 1} '
+          f'envs for this {int(env.sys.nv)}-dof task); {remedy}')
+
+
 def cpu_seed_problem(env, num_seeds: int):
   """Why ``num_seeds`` seeds cannot be evaluated here, or None.
 
   The evaluators split episodes into batches below ``cpu_batch_limit``, but
   one episode of every seed must fit one batch.
   """
-  limit = cpu_batch_limit(env)
-  if limit is None or num_seeds <= limit:
-    return None
-  import jaxlib  # pylint: disable=g-import-not-at-top
-  return (f'{num_seeds} seeds evaluated in parallel would hang on the CPU '
-          f'with jaxlib {jaxlib.__version__} (batched Cholesky deadlock at > '
-          f'{limit} envs for this {int(env.sys.nv)}-dof task); train at most '
-          f'{limit} seeds a run here, or use a GPU')
+  return _hang_problem(
+      env, num_seeds, 'seeds evaluated in parallel',
+      f'train at most {cpu_batch_limit(env)} seeds a run here, or use a GPU')
 
 
 def cpu_batch_problem(env, num_envs: int):
@@ -338,11 +344,5 @@ def cpu_batch_problem(env, num_envs: int):
   For code that steps its own batch whole (the evaluators split theirs: see
   ``cpu_batch_limit``).
   """
-  limit = cpu_batch_limit(env)
-  if limit is None or num_envs <= limit:
-    return None
-  import jaxlib  # pylint: disable=g-import-not-at-top
-  return (f'{num_envs} parallel episodes would hang on the CPU with jaxlib '
-          f'{jaxlib.__version__} (batched Cholesky deadlock at >= {limit + 1} '
-          f'envs for this {int(env.sys.nv)}-dof task); use fewer evaluation '
-          f'episodes, or a GPU')
+  return _hang_problem(env, num_envs, 'parallel episodes',
+                       'use fewer evaluation episodes, or a GPU')
